@@ -1,0 +1,328 @@
+"""Test records: construction with validation, coulomb counting, resampling.
+
+A :class:`Test` is one cycler test on one cell: time stamps (s), current (A,
+positive on discharge), terminal voltage (V), the soak temperature (degC),
+the SoC at the first sample and the capacity/coulombic efficiency used to
+count charge.  Arrays are ``numpy`` float64 at this edge of the library.
+
+Time convention (zero-order hold): sample ``k`` holds its current and voltage
+over ``[t_k, t_{k+1})``.  Coulomb counting and resampling both follow it, so
+resampling by window averaging conserves charge exactly.
+
+Reading and writing campaign folders lives in :mod:`lpvjax.campaign`.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Literal
+
+import equinox as eqx
+import numpy as np
+
+from .errors import DataError, DataWarning
+
+Role = Literal["fit", "validate", "ocv-test"]
+ROLES: tuple[str, ...] = ("fit", "validate", "ocv-test")
+
+#: Allowed SoC excursion during coulomb counting before it is called an error.
+SOC_TOLERANCE = 0.02
+#: Terminal voltage bounds (V) accepted for a single cell.
+VOLTAGE_RANGE = (0.0, 5.0)
+
+
+class Test(eqx.Module):
+    """One isothermal cycler test (arrays in SI units, numpy float64).
+
+    Attributes:
+        time_s: sample times (s), strictly increasing, shape (N,).
+        current_a: current (A), positive on discharge, shape (N,).
+        voltage_v: terminal voltage (V), shape (N,).
+        temperature_c: soak / chamber temperature of the test (degC).
+        initial_soc: SoC at the first sample (fraction, 0..1).
+        capacity_ah: capacity used for coulomb counting (Ah).
+        coulombic_efficiency: efficiency applied to charging current only.
+        role: ``"fit"``, ``"validate"`` or ``"ocv-test"``.
+        measured_temperature_c: measured cell temperature (degC), or None.
+        source: where the test came from (file path or ``"<array>"``).
+        extra: other manifest keys of the dataset entry, as
+            ``((key, json_text), ...)`` so that a round trip keeps them.
+    """
+
+    time_s: np.ndarray
+    current_a: np.ndarray
+    voltage_v: np.ndarray
+    temperature_c: float
+    initial_soc: float
+    capacity_ah: float
+    coulombic_efficiency: float = 1.0
+    role: str = eqx.field(default="fit", static=True)
+    measured_temperature_c: np.ndarray | None = None
+    source: str = eqx.field(default="<array>", static=True)
+    extra: tuple[tuple[str, str], ...] = eqx.field(default=(), static=True)
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.time_s.shape[0])
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.time_s[-1] - self.time_s[0])
+
+
+# --------------------------------------------------------------------------
+# validation
+
+
+def _where(source: str, column: str, index: int, *, csv_rows: bool) -> str:
+    """Human-readable location of one sample."""
+    if csv_rows:  # header is line 1, sample 0 is line 2
+        return f"{source}, column '{column}', line {index + 2} (sample {index})"
+    return f"{source}, '{column}', sample {index}"
+
+
+def _check_finite(x: np.ndarray, source: str, column: str, csv_rows: bool) -> None:
+    bad = np.flatnonzero(~np.isfinite(x))
+    if bad.size:
+        k = int(bad[0])
+        raise DataError(
+            f"{_where(source, column, k, csv_rows=csv_rows)}: value {x[k]!r} is not finite "
+            f"({bad.size} such samples in all). Remove or repair these samples "
+            "(lpvjax never drops samples silently)."
+        )
+
+
+def _validate_arrays(
+    time_s: np.ndarray,
+    current_a: np.ndarray,
+    voltage_v: np.ndarray,
+    measured_temperature_c: np.ndarray | None,
+    source: str,
+    csv_rows: bool,
+) -> None:
+    n = time_s.shape[0]
+    for name, arr in (("current_a", current_a), ("voltage_v", voltage_v)) + (
+        (("temperature_c", measured_temperature_c),) if measured_temperature_c is not None else ()
+    ):
+        if arr.ndim != 1 or arr.shape[0] != n:
+            raise DataError(
+                f"{source}: '{name}' has shape {arr.shape}, expected ({n},) like time_s. "
+                "Pass one value per time stamp."
+            )
+    if time_s.ndim != 1:
+        raise DataError(f"{source}: 'time_s' must be one-dimensional, got shape {time_s.shape}.")
+    if n < 2:
+        raise DataError(f"{source}: a test needs at least 2 samples, got {n}.")
+    for name, arr in (("time_s", time_s), ("current_a", current_a), ("voltage_v", voltage_v)):
+        _check_finite(arr, source, name, csv_rows)
+    if measured_temperature_c is not None:
+        _check_finite(measured_temperature_c, source, "temperature_c", csv_rows)
+    dt = np.diff(time_s)
+    bad = np.flatnonzero(dt <= 0)
+    if bad.size:
+        k = int(bad[0]) + 1
+        raise DataError(
+            f"{_where(source, 'time_s', k, csv_rows=csv_rows)}: time {time_s[k]!r} s is not "
+            f"after the previous sample's {time_s[k - 1]!r} s; time must be strictly increasing "
+            f"({bad.size} such samples). Sort the rows or remove duplicated time stamps."
+        )
+    lo, hi = VOLTAGE_RANGE
+    bad = np.flatnonzero((voltage_v <= lo) | (voltage_v >= hi))
+    if bad.size:
+        k = int(bad[0])
+        raise DataError(
+            f"{_where(source, 'voltage_v', k, csv_rows=csv_rows)}: voltage {voltage_v[k]!r} V is "
+            f"outside ({lo}, {hi}) V for a single cell ({bad.size} such samples). Check that the "
+            "column is in volts (not mV) and is the cell, not the pack, voltage."
+        )
+
+
+def _check_plausibility(test: Test) -> None:
+    """Warn (with the evidence) when current looks like mA or has the wrong sign."""
+    i, v = test.current_a, test.voltage_v
+    peak = float(np.max(np.abs(i)))
+    c_rate = peak / test.capacity_ah
+    if c_rate > 50.0:
+        warnings.warn(
+            f"{test.source}: peak |current| is {peak:.4g} A = {c_rate:.0f}C for a "
+            f"{test.capacity_ah:g} Ah cell; the current may be in mA. Divide it by 1000 if so.",
+            DataWarning,
+            stacklevel=3,
+        )
+    # at a current step the ohmic drop makes dV have the opposite sign of dI
+    di, dv = np.diff(i), np.diff(v)
+    steps = np.abs(di) > 0.05 * max(peak, 1e-12)
+    n_steps = int(np.count_nonzero(steps))
+    if n_steps >= 5:
+        rising = int(np.count_nonzero(np.sign(dv[steps]) == np.sign(di[steps])))
+        falling = int(np.count_nonzero(np.sign(dv[steps]) == -np.sign(di[steps])))
+        if rising > 2 * falling and rising >= 5:
+            warnings.warn(
+                f"{test.source}: at {rising} of {n_steps} current steps the voltage moved in the "
+                f"same direction as the current (opposite at only {falling}); with current "
+                "positive on discharge it should drop when the current rises. The current sign "
+                "convention looks reversed: negate current_a.",
+                DataWarning,
+                stacklevel=3,
+            )
+
+
+def make_test(
+    time_s,
+    current_a,
+    voltage_v,
+    *,
+    temperature_c: float,
+    initial_soc: float,
+    capacity_ah: float,
+    coulombic_efficiency: float = 1.0,
+    role: Role = "fit",
+    measured_temperature_c=None,
+    source: str = "<array>",
+    extra: tuple[tuple[str, str], ...] = (),
+    _csv_rows: bool = False,
+) -> Test:
+    """Build a validated :class:`Test` from arrays (notebook entry point).
+
+    Arguments are in SI units: ``time_s`` (s), ``current_a`` (A, positive on
+    discharge), ``voltage_v`` (V), ``temperature_c`` (degC), ``capacity_ah``
+    (Ah).  Raises :class:`~lpvjax.errors.DataError` naming the sample on
+    non-finite values, non-increasing time, voltage outside (0, 5) V, bad
+    scalars, or SoC leaving [-0.02, 1.02] during coulomb counting; warns
+    when current looks like mA or has the opposite sign convention.
+    """
+    t = np.asarray(time_s, dtype=np.float64)
+    i = np.asarray(current_a, dtype=np.float64)
+    v = np.asarray(voltage_v, dtype=np.float64)
+    tm = None if measured_temperature_c is None else np.asarray(measured_temperature_c, np.float64)
+    if role not in ROLES:
+        raise DataError(f"{source}: unknown role {role!r}; use one of {', '.join(ROLES)}.")
+    for name, val, ok, hint in (
+        ("capacity_ah", capacity_ah, lambda x: x > 0, "a positive capacity in Ah"),
+        ("initial_soc", initial_soc, lambda x: 0.0 <= x <= 1.0, "a fraction in [0, 1]"),
+        ("coulombic_efficiency", coulombic_efficiency, lambda x: 0.0 < x <= 1.0, "in (0, 1]"),
+        ("temperature_c", temperature_c, lambda x: -100.0 < x < 200.0, "degrees Celsius"),
+    ):
+        try:
+            fval = float(val)
+        except (TypeError, ValueError):
+            raise DataError(f"{source}: {name} = {val!r} is not a number; give {hint}.") from None
+        if not np.isfinite(fval) or not ok(fval):
+            raise DataError(f"{source}: {name} = {val!r} is invalid; give {hint}.")
+    _validate_arrays(t, i, v, tm, source, _csv_rows)
+    test = Test(
+        time_s=t,
+        current_a=i,
+        voltage_v=v,
+        temperature_c=float(temperature_c),
+        initial_soc=float(initial_soc),
+        capacity_ah=float(capacity_ah),
+        coulombic_efficiency=float(coulombic_efficiency),
+        role=role,
+        measured_temperature_c=tm,
+        source=source,
+        extra=tuple(extra),
+    )
+    _check_plausibility(test)
+    soc(test, _csv_rows=_csv_rows)  # raises if SoC leaves the allowed range
+    return test
+
+
+# --------------------------------------------------------------------------
+# coulomb counting, over-voltage
+
+
+def soc(test: Test, *, check: bool = True, _csv_rows: bool = False) -> np.ndarray:
+    """State of charge by coulomb counting, shape (N,), fraction.
+
+    ``z[0] = initial_soc`` and ``z[k+1] = z[k] - eta_k i_k (t_{k+1} - t_k) / (3600 Q)``
+    with ``eta_k = coulombic_efficiency`` when ``i_k < 0`` (charge) and 1
+    otherwise: the current of sample ``k`` holds until the next sample.
+
+    With ``check`` (default) a SoC outside ``[-0.02, 1.02]`` raises a
+    :class:`~lpvjax.errors.DataError` naming the first offending sample.
+    """
+    i = test.current_a
+    eta = np.where(i < 0.0, test.coulombic_efficiency, 1.0)
+    dq = eta[:-1] * i[:-1] * np.diff(test.time_s) / (3600.0 * test.capacity_ah)
+    z = test.initial_soc - np.concatenate([[0.0], np.cumsum(dq)])
+    if check:
+        lo, hi = -SOC_TOLERANCE, 1.0 + SOC_TOLERANCE
+        bad = np.flatnonzero((z < lo) | (z > hi))
+        if bad.size:
+            k = int(bad[0])
+            where = _where(test.source, "current_a", k, csv_rows=_csv_rows)
+            raise DataError(
+                f"{where}: coulomb-counted SoC reaches {z[k]:.4f} at t = {test.time_s[k]:g} s, "
+                f"outside [{lo:g}, {hi:g}] (initial_soc {test.initial_soc:g}, capacity "
+                f"{test.capacity_ah:g} Ah). The capacity, the initial SoC or the current sign "
+                "(positive on discharge) is likely wrong."
+            )
+    return z
+
+
+def overvoltage(test: Test, ocv, *, extrapolate: bool = False) -> np.ndarray:
+    """Over-voltage ``y = V - OCV(z, T)`` (V) at the test's soak temperature, shape (N,).
+
+    ``ocv`` is an :class:`~lpvjax.ocv.OCVTable`.  SoC comes from :func:`soc`.
+    """
+    from .ocv import check_coverage  # local: ocv imports nothing from here at module level
+
+    z = soc(test)
+    temp = np.full_like(z, test.temperature_c)
+    check_coverage(ocv, z, temp, extrapolate=extrapolate, source=test.source)
+    return test.voltage_v - np.asarray(ocv(z, temp, extrapolate=extrapolate))
+
+
+# --------------------------------------------------------------------------
+# resampling
+
+
+def _window_means(t: np.ndarray, x: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Mean of the zero-order-hold signal (t, x) over windows [edges[j], edges[j+1])."""
+    dt = np.diff(t)
+    cum = np.concatenate([[0.0], np.cumsum(x[:-1] * dt)])  # integral up to t_k
+    k = np.clip(np.searchsorted(t, edges, side="right") - 1, 0, len(t) - 1)
+    integral = cum[k] + x[k] * (edges - t[k])
+    return np.diff(integral) / np.diff(edges)
+
+
+def resample(test: Test, period_s: float = 1.0) -> Test:
+    """Resample to a uniform period by averaging over each window (anti-aliasing).
+
+    The signals are zero-order-hold (sample k holds over ``[t_k, t_{k+1})``);
+    new sample j is the time average over ``[t_0 + j T, t_0 + (j+1) T)`` and is
+    stamped at the window start.  Only whole windows inside ``[t_0, t_{N-1}]``
+    are kept.  Charge (hence coulomb-counted SoC at window edges) is conserved
+    exactly; non-uniform input time stamps are handled.
+    """
+    period_s = float(period_s)
+    if not np.isfinite(period_s) or period_s <= 0:
+        raise DataError(f"resample: period_s = {period_s!r} must be a positive number of seconds.")
+    t = test.time_s
+    n_win = int(np.floor((t[-1] - t[0]) / period_s + 1e-9))
+    if n_win < 2:
+        raise DataError(
+            f"{test.source}: lasts {t[-1] - t[0]:g} s, shorter than two periods of {period_s:g} s; "
+            "choose a shorter period_s."
+        )
+    edges = t[0] + period_s * np.arange(n_win + 1)
+    # the last window must end inside the data: its end is the last sample's start at most
+    edges[-1] = min(edges[-1], t[-1])
+    tm = test.measured_temperature_c
+    return eqx.tree_at(
+        lambda s: (s.time_s, s.current_a, s.voltage_v, s.measured_temperature_c),
+        test,
+        (
+            edges[:-1].copy(),
+            _window_means(t, test.current_a, edges),
+            _window_means(t, test.voltage_v, edges),
+            None if tm is None else _window_means(t, tm, edges),
+        ),
+        is_leaf=lambda x: x is None,
+    )
+
+
+def median_period(test: Test) -> float:
+    """Median sampling period (s) of a test."""
+    return float(np.median(np.diff(test.time_s)))
