@@ -252,11 +252,13 @@ def soc(test: Test, *, check: bool = True, _csv_rows: bool = False) -> np.ndarra
         if bad.size:
             k = int(bad[0])
             where = _where(test.source, "current_a", k, csv_rows=_csv_rows)
+            c_rate = float(np.max(np.abs(i))) / test.capacity_ah
+            hint = f" (peak current is {c_rate:.0f}C: it looks like mA)" if c_rate > 50 else ""
             raise DataError(
                 f"{where}: coulomb-counted SoC reaches {z[k]:.4f} at t = {test.time_s[k]:g} s, "
                 f"outside [{lo:g}, {hi:g}] (initial_soc {test.initial_soc:g}, capacity "
                 f"{test.capacity_ah:g} Ah). The capacity, the initial SoC or the current sign "
-                "(positive on discharge) is likely wrong."
+                f"(positive on discharge) is likely wrong{hint}."
             )
     return z
 

@@ -88,7 +88,8 @@ def make_ocv_table(soc_grid, temperature_c, ocv_v) -> OCVTable:
     v = np.asarray(ocv_v, np.float64)
     if v.ndim == 1:
         v = v[None, :]
-    return OCVTable(np.asarray(soc_grid, np.float64), t, v)
+    s = np.asarray(soc_grid, np.float64)
+    return OCVTable(jnp.asarray(s), jnp.asarray(t), jnp.asarray(v))
 
 
 def _segment(grid: Array, x: Array) -> tuple[Array, Array]:
@@ -100,7 +101,7 @@ def _segment(grid: Array, x: Array) -> tuple[Array, Array]:
 
 def _evaluate(table: OCVTable, z, temperature_c, extrapolate: bool, derivative: bool):
     z, temp = jnp.broadcast_arrays(jnp.asarray(z, jnp.float64), jnp.asarray(temperature_c, jnp.float64))
-    s, tg, v = table.soc, table.temperature_c, table.ocv_v
+    s, tg, v = (jnp.asarray(x) for x in (table.soc, table.temperature_c, table.ocv_v))
     if not extrapolate:
         z = eqx.error_if(
             z,

@@ -1,0 +1,212 @@
+"""Scheduling input of the LPV model (Hu & Yurkovich 2011, section 4.1).
+
+The current ``i`` (A, positive on discharge) is split by direction,
+``u_d = max(i, 0)`` and ``u_c = min(i, 0)``, and scheduled on SoC ``z``
+through the linear-spline basis ``L_rho(z) = max(z - rho, 0)`` on knots
+``rho_1 < ... < rho_s``.  With ``p(z) = [L_rho_1(z), ..., L_rho_s(z)]`` the
+augmented input is
+
+    mu = [u_c; p(z) u_c; u_d; p(z) u_d]          (2 (s + 1) channels),
+
+so that an input gain ``b(z, dir) = c_0 + sum_j c_j L_rho_j(z)`` is piecewise
+linear in SoC with breakpoints at the knots and constant below the first.
+
+:func:`check_excitation` tests persistence of excitation: rank and
+condition number of the Gram of the block-Hankel matrix of ``mu`` (channels
+scaled to unit RMS), and on failure names the channels that cannot be told
+apart and why, in battery terms.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from .errors import ExcitationError
+
+
+def spline_basis(z: ArrayLike, knots: ArrayLike) -> Float[Array, "... s"]:
+    """Linear-spline basis ``L_rho(z) = max(z - rho, 0)``, one column per knot."""
+    z = jnp.asarray(z, jnp.float64)
+    knots = jnp.asarray(knots, jnp.float64)
+    return jnp.maximum(z[..., None] - knots, 0.0)
+
+
+def scheduling_input(current_a: ArrayLike, z: ArrayLike, knots: ArrayLike) -> Float[Array, "... m"]:
+    """Augmented input ``mu = [u_c, p(z) u_c, u_d, p(z) u_d]`` (A and A x SoC), shape (..., 2(s+1))."""
+    i = jnp.asarray(current_a, jnp.float64)
+    p = spline_basis(z, knots)
+    u_c, u_d = jnp.minimum(i, 0.0)[..., None], jnp.maximum(i, 0.0)[..., None]
+    return jnp.concatenate([u_c, p * u_c, u_d, p * u_d], axis=-1)
+
+
+def channel_names(knots: Sequence[float]) -> list[str]:
+    """Names of the channels of :func:`scheduling_input` for ``knots``."""
+    names = []
+    for d in ("u_c", "u_d"):
+        names += [d] + [f"L({k:g})*{d}" for k in knots]
+    return names
+
+
+def validate_knots(knots: ArrayLike) -> np.ndarray:
+    """Knots as a strictly increasing float64 array inside (0, 1); errors say how to fix."""
+    k = np.atleast_1d(np.asarray(knots, np.float64))
+    if k.ndim != 1:
+        raise ValueError(f"soc_knots must be a 1-D sequence, got shape {k.shape}.")
+    if not np.all(np.isfinite(k)) or np.any((k <= 0) | (k >= 1)):
+        raise ValueError(f"soc_knots {k.tolist()} must lie strictly inside (0, 1) (SoC as a fraction).")
+    if np.any(np.diff(k) <= 0):
+        raise ValueError(f"soc_knots {k.tolist()} must be strictly increasing.")
+    return k
+
+
+class ExcitationReport(eqx.Module):
+    """Result of :func:`check_excitation`.
+
+    Attributes:
+        rank: numerical rank of the scaled block-Hankel Gram.
+        size: its dimension, ``block_rows * m``.
+        condition_number: ratio of its largest to smallest eigenvalue.
+        channel_rms: RMS of each input channel (before scaling).
+        problems: human-readable reasons for a failure (empty when ok).
+    """
+
+    rank: int
+    size: int
+    condition_number: float
+    channel_rms: np.ndarray
+    problems: tuple[str, ...] = eqx.field(static=True)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def hankel_gram(w: np.ndarray, block_rows: int) -> np.ndarray:
+    """Gram ``H H^T`` of the block-Hankel matrix of ``w`` (N, m) with ``block_rows`` rows.
+
+    ``H`` has block row ``p`` equal to ``w[p : p + j].T`` with
+    ``j = N - block_rows + 1``; block (p, q) of the Gram is
+    ``sum_t w[t+p] w[t+q]^T``.  Computed from the ``block_rows`` lagged
+    products of ``w`` with edge corrections, never forming ``H``.
+    """
+    w = np.asarray(w, np.float64)
+    n, m = w.shape
+    k = int(block_rows)
+    j = n - k + 1
+    g = np.empty((k * m, k * m))
+    for d in range(k):
+        # block (p, p + d) = sum_{t=p}^{p+j-1} w[t] w[t+d]^T
+        full = w[: n - d].T @ w[d:]  # t = 0 .. n-1-d
+        head = np.zeros((m, m))
+        for p in range(k - d):
+            tail_lo = p + j  # terms t = p+j .. n-1-d are outside the window
+            tail = w[tail_lo : n - d].T @ w[tail_lo + d : n] if tail_lo < n - d else 0.0
+            blk = full - head - tail
+            g[p * m : (p + 1) * m, (p + d) * m : (p + d + 1) * m] = blk
+            g[(p + d) * m : (p + d + 1) * m, p * m : (p + 1) * m] = blk.T
+            head = head + np.outer(w[p], w[p + d])
+    return g
+
+
+def _battery_hints(current_a: np.ndarray, z: np.ndarray, knots: np.ndarray) -> list[str]:
+    """Reasons, in battery terms, why spline channels cannot be identified."""
+    hints = []
+    for name, mask in (("charging", current_a < 0), ("discharging", current_a > 0)):
+        chan = "charge" if name == "charging" else "discharge"
+        if not mask.any():
+            hints.append(f"no {name} at all: the {chan} channels u_{chan[0]} and L(.)*u_{chan[0]} are zero")
+            continue
+        zmin, zmax = float(z[mask].min()), float(z[mask].max())
+        above = knots[knots >= zmax]
+        if above.size:
+            hints.append(
+                f"no {name} above SoC {above[0]:g} (the highest SoC with {name} is {zmax:.3f}): "
+                f"the knot{'s' if above.size > 1 else ''} at {', '.join(f'{k:g}' for k in above)} "
+                f"{'are' if above.size > 1 else 'is'} not excited in the {chan} channel"
+            )
+        below = knots[knots <= zmin]
+        if below.size >= 2:  # L_a - L_b = (b - a) on every such sample: collinear with u
+            hints.append(
+                f"no {name} below SoC {zmin:.3f}: for every {name} sample the knots at "
+                f"{', '.join(f'{k:g}' for k in below)} give splines that differ by a constant, so "
+                f"they cannot be told apart from each other and the base {chan} channel"
+            )
+    return hints
+
+
+def check_excitation(
+    mu: ArrayLike,
+    block_rows: int,
+    *,
+    names: Sequence[str] | None = None,
+    current_a: ArrayLike | None = None,
+    z: ArrayLike | None = None,
+    knots: ArrayLike | None = None,
+    max_condition: float = 1e10,
+    raise_on_failure: bool = True,
+) -> ExcitationReport:
+    """Persistence-of-excitation check of ``mu`` (N, m) for ``block_rows`` block rows.
+
+    Each channel is scaled to unit RMS; the Gram of the block-Hankel matrix
+    with ``block_rows`` block rows must have full rank and a condition number
+    below ``max_condition``.  On failure the error names the channels that are
+    zero or nearly collinear (from the smallest eigenvector of the channel
+    Gram) and, when ``current_a``, ``z`` and ``knots`` are given, says why in
+    battery terms (e.g. "no charging above SoC 0.8: the knot at 0.8 is not
+    excited in the charge channel").  Raises :class:`ExcitationError` unless
+    ``raise_on_failure=False``.
+    """
+    mu = np.asarray(mu, np.float64)
+    if mu.ndim != 2:
+        raise ValueError(f"mu must have shape (N, m), got {mu.shape}.")
+    n, m = mu.shape
+    names = list(names) if names is not None else (
+        channel_names(np.asarray(knots)) if knots is not None and 2 * (len(np.atleast_1d(knots)) + 1) == m
+        else [f"channel {c}" for c in range(m)]
+    )
+    if n < 2 * block_rows * m:
+        raise ExcitationError(
+            f"{n} samples are too few to check excitation of {m} channels with {block_rows} block rows "
+            f"(need at least {2 * block_rows * m}); use more data or fewer block rows / knots."
+        )
+    rms = np.sqrt(np.mean(mu**2, axis=0))
+    problems: list[str] = []
+    dead = [names[c] for c in np.flatnonzero(rms <= 1e-12 * max(rms.max(), 1e-300))]
+    if dead:
+        problems.append(f"channel(s) {', '.join(dead)} are identically zero")
+    scaled = mu / np.where(rms > 0, rms, 1.0)
+    g = hankel_gram(scaled, block_rows) / (n - block_rows + 1)
+    ev = np.linalg.eigvalsh(g)
+    top = max(ev[-1], 1e-300)
+    rank = int(np.count_nonzero(ev > top * 1e-12))
+    cond = float(top / ev[0]) if ev[0] > 0 else float("inf")
+    if not dead and (rank < g.shape[0] or cond > max_condition):
+        cg = scaled.T @ scaled / n
+        cev, cvec = np.linalg.eigh(cg)
+        if cev[0] * max_condition < cev[-1]:
+            v = cvec[:, 0]
+            involved = [names[c] for c in np.argsort(-np.abs(v)) if abs(v[c]) > 0.2 * np.abs(v).max()]
+            problems.append(
+                "channels " + ", ".join(involved) + f" are nearly collinear (channel Gram condition "
+                f"{cev[-1] / max(cev[0], 1e-300):.3g})"
+            )
+        else:
+            problems.append(
+                f"the input varies too little in time for {block_rows} block rows (block-Hankel Gram "
+                f"rank {rank} of {g.shape[0]}, condition {cond:.3g}); use a richer current profile "
+                "(steps of varying length and amplitude) or fewer block rows"
+            )
+    if problems and current_a is not None and z is not None and knots is not None:
+        problems += _battery_hints(np.asarray(current_a), np.asarray(z), np.atleast_1d(np.asarray(knots)))
+    report = ExcitationReport(rank, int(g.shape[0]), cond, rms, tuple(problems))
+    if problems and raise_on_failure:
+        raise ExcitationError(
+            "input is not persistently exciting: " + "; ".join(problems) + ". Move or remove the knots "
+            "named, add charge/discharge steps in the SoC ranges named, or reduce block_rows."
+        )
+    return report

@@ -1,0 +1,23 @@
+"""Shared fixtures.  Importing lpvjax enables float64 in JAX for the whole run."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import lpvjax  # noqa: F401
+
+#: Real measured data (Plett, CC BY-NC-SA 4.0); tests that need it skip when it is absent.
+PLETT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "plett_a123"
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(1234)
+
+
+@pytest.fixture(scope="session")
+def plett_path():
+    if not (PLETT / "campaign.json").is_file():
+        pytest.skip(f"real A123 data not present at {PLETT}")
+    return PLETT
