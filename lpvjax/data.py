@@ -49,6 +49,8 @@ class Test(eqx.Module):
             ``((key, json_text), ...)`` so that a round trip keeps them.
     """
 
+    __test__ = False  # not a pytest test class
+
     time_s: np.ndarray
     current_a: np.ndarray
     voltage_v: np.ndarray

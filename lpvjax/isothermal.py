@@ -1,0 +1,293 @@
+"""Isothermal LPV identification (Hu & Yurkovich 2011, sections 4-5).
+
+At one temperature the over-voltage ``y = V - OCV(z, T)`` is modelled as an
+LTI system in the scheduling input ``mu`` (:mod:`lpvjax.scheduling`):
+
+    x[k+1] = A x[k] + B mu[k],    y[k] = C x[k] + D mu[k],
+
+so ``A`` and ``C`` are constant while the input gains ``B(z, dir)`` and the
+feed-through ``D(z, dir)`` are piecewise linear in SoC with one set of
+spline coefficients per current direction.  :func:`identify_isothermal`
+resamples the tests, builds ``y`` and ``mu``, checks excitation, runs the
+subspace core on all tests together, puts the model in standard form and
+reports the open-loop simulation error of every test.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import ArrayLike
+
+from . import subspace
+from .data import Test, median_period, overvoltage, resample, soc
+from .errors import LpvjaxError
+from .ocv import OCVTable
+from .scheduling import check_excitation, scheduling_input, spline_basis, validate_knots
+from ._lti import simulate_lti
+from .standard_form import to_standard_form
+
+#: Directions, in the order of the blocks of ``mu``.
+DIRECTIONS = ("charge", "discharge")
+
+
+class IsothermalModel(eqx.Module):
+    """LPV over-voltage model at one temperature, in standard form.
+
+    Attributes:
+        temperature_c: the temperature it was identified at (degC).
+        dt_s: sampling period (s) of the discrete-time model.
+        knots: SoC knots of the spline basis, shape (s,).
+        A, B, C, D: the model on ``mu`` (A (n, n), B (n, 2(s+1)), C (1, n), D (1, 2(s+1))).
+        form: ``"diagonal"`` (RC standard form), ``"real-modal"`` or ``"general"``.
+        singular_values: singular values used to choose the order.
+        notes: warnings raised during identification (form, sampling, ...).
+    """
+
+    temperature_c: float
+    dt_s: float
+    knots: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    form: str = eqx.field(static=True)
+    singular_values: np.ndarray
+    notes: tuple[str, ...] = eqx.field(static=True, default=())
+
+    @property
+    def order(self) -> int:
+        return int(self.A.shape[0])
+
+    @property
+    def eigenvalues(self) -> np.ndarray:
+        return np.sort(np.linalg.eigvals(self.A))
+
+    def _coeffs(self, mat: np.ndarray, direction: str) -> np.ndarray:
+        s1 = len(self.knots) + 1
+        k = DIRECTIONS.index(direction)
+        return mat[:, k * s1 : (k + 1) * s1]
+
+    def input_gain(self, z: ArrayLike, direction: str) -> np.ndarray:
+        """``b(z, dir)``: gain from current (A) to each state, shape (..., n)."""
+        basis = np.concatenate([np.ones_like(np.asarray(z, float))[..., None], np.asarray(spline_basis(z, self.knots))], -1)
+        return basis @ self._coeffs(self.B, direction).T
+
+    def feedthrough(self, z: ArrayLike, direction: str) -> np.ndarray:
+        """``D(z, dir)``: instantaneous over-voltage per ampere (ohm), shape (...,)."""
+        basis = np.concatenate([np.ones_like(np.asarray(z, float))[..., None], np.asarray(spline_basis(z, self.knots))], -1)
+        return basis @ self._coeffs(self.D, direction)[0]
+
+
+class EquivalentCircuit(eqx.Module):
+    """RC-circuit reading of a standard-form model on a SoC grid.
+
+    ``R0 = -D``, ``tau_k = -dt / ln(lambda_k)``, ``R_k = b_k / (1 - lambda_k)``,
+    ``C_k = tau_k / R_k``.  Arrays indexed ``[direction, soc]`` with direction
+    0 = charge, 1 = discharge.
+
+    Attributes:
+        soc: the SoC grid, shape (n_z,).
+        r0_ohm: series resistance, shape (2, n_z).
+        tau_s: branch time constants (s), shape (n,).
+        r_ohm: branch resistances, shape (n, 2, n_z).
+        c_farad: branch capacitances, shape (n, 2, n_z).
+    """
+
+    soc: np.ndarray
+    r0_ohm: np.ndarray
+    tau_s: np.ndarray
+    r_ohm: np.ndarray
+    c_farad: np.ndarray
+
+
+def equivalent_circuit(model: IsothermalModel, soc_grid: ArrayLike | None = None) -> EquivalentCircuit:
+    """R0(z, dir), R_k(z, dir), tau_k, C_k of a diagonal standard-form model.
+
+    Raises :class:`LpvjaxError` when the model has no RC reading (complex,
+    non-positive or unstable eigenvalues), saying why.
+    """
+    if model.form != "diagonal":
+        raise LpvjaxError(
+            f"the model at {model.temperature_c:g} degC is in '{model.form}' form, not the RC standard "
+            "form, so it has no equivalent circuit; identify with a lower order."
+        )
+    lam = np.diag(model.A)
+    if np.any((lam <= 0) | (lam >= 1)):
+        raise LpvjaxError(
+            f"eigenvalues {lam.tolist()} at {model.temperature_c:g} degC are not all in (0, 1): no RC reading."
+        )
+    z = np.linspace(0.0, 1.0, 101) if soc_grid is None else np.asarray(soc_grid, float)
+    tau = -model.dt_s / np.log(lam)
+    r0 = np.stack([-model.feedthrough(z, d) for d in DIRECTIONS])
+    r = np.stack([model.input_gain(z, d) / (1.0 - lam) for d in DIRECTIONS], axis=1).transpose(2, 0, 1)
+    with np.errstate(divide="ignore"):
+        c = tau[:, None, None] / r
+    return EquivalentCircuit(z, r0, tau, r, c)
+
+
+# --------------------------------------------------------------------------
+# data preparation
+
+
+class Prepared(eqx.Module):
+    """Identification data of one test: resampled record, SoC, over-voltage, mu."""
+
+    test: Test
+    z: np.ndarray
+    y: np.ndarray
+    mu: np.ndarray
+
+
+def common_period(tests: Sequence[Test], period_s: float | None) -> float:
+    """The sampling period used for identification: ``period_s``, or the slowest test's.
+
+    Data are never upsampled: a test sampled more slowly than ``period_s``
+    raises the period to its own median period.
+    """
+    slowest = max(median_period(t) for t in tests)
+    return slowest if period_s is None else max(float(period_s), slowest)
+
+
+def prepare(test: Test, ocv: OCVTable, knots: np.ndarray, period_s: float) -> Prepared:
+    """Resample ``test`` to ``period_s`` (window average) and build ``z``, ``y`` and ``mu``."""
+    dt = np.diff(test.time_s)
+    uniform = np.allclose(dt, period_s, rtol=1e-6, atol=0.0)
+    rec = test if uniform else resample(test, period_s)
+    z = soc(rec)
+    y = overvoltage(rec, ocv)
+    mu = np.asarray(scheduling_input(rec.current_a, z, knots))
+    return Prepared(rec, z, y, mu)
+
+
+def _check_knots_covered(knots: np.ndarray, data: Sequence[Prepared]) -> None:
+    zmin = min(float(p.z.min()) for p in data)
+    zmax = max(float(p.z.max()) for p in data)
+    outside = knots[(knots <= zmin) | (knots >= zmax)]
+    if outside.size:
+        raise LpvjaxError(
+            f"soc_knots {outside.tolist()} lie outside the SoC range covered by the tests "
+            f"[{zmin:.3f}, {zmax:.3f}]; a knot there cannot be identified. Remove them or choose "
+            f"knots inside ({zmin:.3f}, {zmax:.3f})."
+        )
+
+
+# --------------------------------------------------------------------------
+# identification
+
+
+class IsothermalResult(eqx.Module):
+    """What :func:`identify_isothermal` returns.
+
+    Attributes:
+        model: the standard-form model.
+        rms_mv: open-loop simulated voltage RMS error (mV) per test, from a zero initial state.
+        sources: the test each entry of ``rms_mv`` belongs to.
+        subspace: the raw subspace result (before the standard form).
+    """
+
+    model: IsothermalModel
+    rms_mv: np.ndarray
+    sources: tuple[str, ...] = eqx.field(static=True)
+    subspace: subspace.SubspaceResult
+
+
+def simulate_prepared(model: IsothermalModel, prep: Prepared, x0=None) -> np.ndarray:
+    """Simulated over-voltage (V) of ``model`` on prepared data ``prep``."""
+    y, _ = simulate_lti(model.A, model.B, model.C, model.D, prep.mu, x0)
+    return np.asarray(y[:, 0])
+
+
+def identify_isothermal(
+    tests: Sequence[Test],
+    ocv: OCVTable,
+    soc_knots: ArrayLike,
+    *,
+    order: int | None = None,
+    max_order: int = 10,
+    block_rows: int = 10,
+    method: str = "n4sid",
+    period_s: float | None = 1.0,
+    check: bool = True,
+) -> IsothermalResult:
+    """Identify the isothermal LPV model of ``tests`` (all at one soak temperature).
+
+    Args:
+        tests: fit tests at one temperature (identified together).
+        ocv: the OCV table used to form the over-voltage.
+        soc_knots: spline knots (SoC fractions, strictly inside the range covered).
+        order: model order; ``None`` chooses it from the largest gap of the
+            singular values up to ``max_order``.
+        block_rows: subspace block rows ``i``.
+        method: ``"n4sid"`` (robust combined, Van Overschee & De Moor) or ``"moesp"``.
+        period_s: identification sampling period (s). Data sampled faster are
+            averaged down to it (anti-aliasing), data sampled slower keep their
+            own period. ``None`` keeps the slowest test's period.
+        check: run the persistence-of-excitation check first.
+
+    The model's eigenvalues within 1e-3 of 1 (time constants above ~1000
+    samples) trigger a warning that suggests a longer period.
+    """
+    tests = list(tests)
+    if not tests:
+        raise LpvjaxError("identify_isothermal: no tests given; pass the fit tests of one temperature.")
+    temps = sorted({t.temperature_c for t in tests})
+    if len(temps) > 1:
+        raise LpvjaxError(
+            f"identify_isothermal: the tests are at several temperatures {temps}; identify each "
+            "temperature on its own (lpvjax fit does this for a campaign)."
+        )
+    knots = validate_knots(soc_knots)
+    period = common_period(tests, period_s)
+    data = [prepare(t, ocv, knots, period) for t in tests]
+    _check_knots_covered(knots, data)
+    if check:
+        check_excitation(
+            np.concatenate([p.mu for p in data]),
+            2 * block_rows,
+            knots=knots,
+            current_a=np.concatenate([p.test.current_a for p in data]),
+            z=np.concatenate([p.z for p in data]),
+        )
+    res = subspace.identify(
+        [p.mu for p in data],
+        [p.y[:, None] for p in data],
+        order=order,
+        block_rows=block_rows,
+        method=method,
+        max_order=max_order,
+    )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sf = to_standard_form(res.A, res.B, res.C, res.D)
+    notes = [str(w.message) for w in caught]
+    lam = np.abs(sf.eigenvalues)
+    slow = lam[lam > 1.0 - 1e-3]
+    if slow.size:
+        tau = -period / np.log(np.minimum(slow, 1 - 1e-12))
+        notes.append(
+            f"eigenvalue(s) {np.real(slow).round(6).tolist()} lie within 1e-3 of 1 (time constants "
+            f"~{np.round(tau).tolist()} s at a {period:g} s period): the subspace step loses accuracy "
+            f"there. Consider a period of about {max(period, float(tau.max()) / 200):.3g} s "
+            "(period_s=...), or accept a less accurate slow branch."
+        )
+    for msg in notes:
+        warnings.warn(f"{temps[0]:g} degC: {msg}", stacklevel=2)
+    model = IsothermalModel(
+        temperature_c=float(temps[0]),
+        dt_s=float(period),
+        knots=knots,
+        A=sf.A,
+        B=sf.B,
+        C=sf.C,
+        D=sf.D,
+        form=sf.form,
+        singular_values=np.asarray(res.singular_values),
+        notes=tuple(notes),
+    )
+    rms = np.array([1e3 * np.sqrt(np.mean((simulate_prepared(model, p) - p.y) ** 2)) for p in data])
+    return IsothermalResult(model, rms, tuple(t.source for t in tests), res)

@@ -1,0 +1,165 @@
+"""The LPV battery model over temperature (paper step 5).
+
+:class:`LPVModel` holds, on a grid of temperature knots, the continuous-time
+quantities of the RC reading of the standard form:
+
+- ``log_tau[t, k]``: log time constant (log s) of branch k,
+- ``r_coef[t, k, d, :]``: spline coefficients of branch resistance R_k(z, dir) (ohm),
+- ``r0_coef[t, d, :]``: spline coefficients of the series resistance R0(z, dir) (ohm),
+
+with direction ``d`` 0 = charge, 1 = discharge and SoC splines
+``R(z) = c_0 + sum_j c_j max(z - rho_j, 0)``.  Between temperature knots the
+coefficients (and ``log_tau``) are interpolated linearly in temperature.
+Storing time constants rather than eigenvalues makes the model independent
+of the sampling period: a branch is discretised exactly (zero-order hold)
+over each sample's own ``dt``, ``x+ = exp(-dt/tau) x + R (1 - exp(-dt/tau)) i``.
+
+Everything is a pytree of ``jax`` arrays, so the model can be simulated,
+differentiated and refined (:mod:`lpvjax.simulate`, :mod:`lpvjax.refine`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from .errors import LpvjaxError
+from .isothermal import IsothermalModel, equivalent_circuit
+from .scheduling import spline_basis
+
+
+class LPVModel(eqx.Module):
+    """LPV over-voltage model scheduled on SoC, temperature and current direction.
+
+    Attributes:
+        temperatures_c: temperature knots (degC), strictly increasing, shape (n_T,).
+        knots: SoC spline knots, shape (s,).
+        log_tau: log time constants (log s), shape (n_T, n), ascending in k.
+        r_coef: branch-resistance spline coefficients (ohm), shape (n_T, n, 2, s+1).
+        r0_coef: series-resistance spline coefficients (ohm), shape (n_T, 2, s+1).
+    """
+
+    temperatures_c: Float[Array, " n_T"]
+    knots: Float[Array, " s"]
+    log_tau: Float[Array, "n_T n"]
+    r_coef: Float[Array, "n_T n 2 s1"]
+    r0_coef: Float[Array, "n_T 2 s1"]
+
+    @property
+    def order(self) -> int:
+        return int(self.log_tau.shape[1])
+
+    @property
+    def temperature_range(self) -> tuple[float, float]:
+        t = np.asarray(self.temperatures_c)
+        return float(t[0]), float(t[-1])
+
+    def at_temperature(self, temperature_c: ArrayLike, *, extrapolate: bool = False):
+        """``(log_tau (.., n), r_coef (.., n, 2, s+1), r0_coef (.., 2, s+1))`` at ``temperature_c``."""
+        return _interp_temperature(self, temperature_c, extrapolate)
+
+    def resistances(self, z: ArrayLike, temperature_c: ArrayLike, direction: int, *, extrapolate: bool = False):
+        """``(R0, R_k, tau_k)`` at SoC ``z`` and temperature ``temperature_c`` (broadcast).
+
+        ``direction`` is 0 for charge, 1 for discharge.  Shapes (...,), (..., n), (..., n).
+        """
+        log_tau, rc, r0c = self.at_temperature(temperature_c, extrapolate=extrapolate)
+        basis = _basis(z, self.knots)
+        r0 = jnp.sum(basis * r0c[..., direction, :], -1)
+        r = jnp.sum(basis[..., None, :] * rc[..., :, direction, :], -1)
+        return r0, r, jnp.exp(log_tau)
+
+
+def _basis(z, knots):
+    z = jnp.asarray(z, jnp.float64)
+    return jnp.concatenate([jnp.ones_like(z)[..., None], spline_basis(z, knots)], -1)
+
+
+def _interp_temperature(model: LPVModel, temperature_c, extrapolate: bool):
+    tg = model.temperatures_c
+    temp = jnp.asarray(temperature_c, jnp.float64)
+    if tg.shape[0] == 1:
+        return (
+            jnp.broadcast_to(model.log_tau[0], temp.shape + model.log_tau.shape[1:]),
+            jnp.broadcast_to(model.r_coef[0], temp.shape + model.r_coef.shape[1:]),
+            jnp.broadcast_to(model.r0_coef[0], temp.shape + model.r0_coef.shape[1:]),
+        )
+    if not extrapolate:
+        temp = eqx.error_if(
+            temp,
+            (temp < tg[0] - 1e-9) | (temp > tg[-1] + 1e-9),
+            "temperature outside the model's temperature grid; identify a model at that temperature "
+            "or pass extrapolate=True to extend it linearly.",
+        )
+    k = jnp.clip(jnp.searchsorted(tg, temp, side="right") - 1, 0, tg.shape[0] - 2)
+    w = (temp - tg[k]) / (tg[k + 1] - tg[k])
+
+    def lerp(a):
+        wa = w.reshape(w.shape + (1,) * (a.ndim - 1))
+        return a[k] * (1.0 - wa) + a[k + 1] * wa
+
+    return lerp(model.log_tau), lerp(model.r_coef), lerp(model.r0_coef)
+
+
+def check_temperatures(model: LPVModel, temperatures: Sequence[float], *, extrapolate: bool, what: str) -> None:
+    """Host-side check that ``temperatures`` lie on the model's grid range; names the offender."""
+    lo, hi = model.temperature_range
+    if extrapolate or np.asarray(model.temperatures_c).size == 1:
+        return
+    bad = [t for t in temperatures if t < lo - 1e-9 or t > hi + 1e-9]
+    if bad:
+        raise LpvjaxError(
+            f"{what}: temperature(s) {sorted(set(bad))} degC are outside the model's range [{lo:g}, {hi:g}] "
+            "degC. Fit a model that covers them, or allow extrapolation explicitly (extrapolate=True / "
+            "--extrapolate)."
+        )
+
+
+def from_isothermal(models: Sequence[IsothermalModel], temperatures_c: Sequence[float] | None = None) -> LPVModel:
+    """Interpolate standardised isothermal models over temperature into one :class:`LPVModel`.
+
+    All models must share the SoC knots and the order and be in the diagonal
+    RC standard form.  With ``temperatures_c`` the grid may be coarser than
+    the models' temperatures: each grid point takes the coefficients linearly
+    interpolated from the two nearest models (refine the result to fit all
+    temperatures jointly).
+    """
+    models = sorted(models, key=lambda m: m.temperature_c)
+    if not models:
+        raise LpvjaxError("from_isothermal: no isothermal models given.")
+    knots = np.asarray(models[0].knots)
+    n = models[0].order
+    for m in models:
+        if m.order != n or not np.allclose(np.asarray(m.knots), knots):
+            raise LpvjaxError(
+                f"from_isothermal: the model at {m.temperature_c:g} degC has order {m.order} and knots "
+                f"{np.asarray(m.knots).tolist()}, unlike order {n} and knots {knots.tolist()} of the first; "
+                "identify all temperatures with the same order and soc_knots."
+            )
+    temps = np.array([m.temperature_c for m in models])
+    if np.any(np.diff(temps) <= 0):
+        raise LpvjaxError(f"from_isothermal: two models share a temperature ({temps.tolist()}).")
+    s1 = len(knots) + 1
+    log_tau = np.empty((len(models), n))
+    r_coef = np.empty((len(models), n, 2, s1))
+    r0_coef = np.empty((len(models), 2, s1))
+    for a, m in enumerate(models):
+        ec = equivalent_circuit(m, np.array([0.5]))  # raises if there is no RC reading
+        lam = np.diag(m.A)
+        log_tau[a] = np.log(ec.tau_s)
+        for d in range(2):
+            r_coef[a, :, d, :] = m.B[:, d * s1 : (d + 1) * s1] / (1.0 - lam)[:, None]
+            r0_coef[a, d, :] = -m.D[0, d * s1 : (d + 1) * s1]
+    full = LPVModel(jnp.asarray(temps), jnp.asarray(knots), jnp.asarray(log_tau), jnp.asarray(r_coef), jnp.asarray(r0_coef))
+    if temperatures_c is None:
+        return full
+    grid = np.asarray(temperatures_c, np.float64)
+    if np.any(np.diff(grid) <= 0):
+        raise LpvjaxError(f"temperatures_c {grid.tolist()} must be strictly increasing.")
+    lt, rc, r0c = full.at_temperature(jnp.asarray(grid), extrapolate=True)
+    return LPVModel(jnp.asarray(grid), jnp.asarray(knots), lt, rc, r0c)

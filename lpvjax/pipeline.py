@@ -1,0 +1,154 @@
+"""Campaign-level steps shared by the API and the command line.
+
+:func:`fit_campaign` identifies every temperature of a campaign (tests with
+role ``fit``) with one common order and knot set and interpolates the
+isothermal models into an :class:`~lpvjax.model.LPVModel`;
+:func:`validate_campaign` simulates every test and reports RMS errors.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable, Sequence
+
+import equinox as eqx
+import numpy as np
+
+from .campaign import Campaign
+from .data import Test
+from .errors import LpvjaxError
+from .isothermal import IsothermalResult, identify_isothermal
+from .model import LPVModel, check_temperatures, from_isothermal
+from .ocv import OCVTable
+from .simulate import simulate
+
+DEFAULT_KNOTS = tuple(np.round(np.arange(0.1, 0.95, 0.1), 10))
+
+
+def campaign_ocv(campaign: Campaign) -> OCVTable:
+    """The campaign's OCV table, or an error that says how to get one."""
+    if campaign.ocv is None:
+        raise LpvjaxError(
+            f"{campaign.path or 'campaign'}: has no OCV table. Name one in campaign.json ('ocv') or "
+            "build one with lpvjax.ocv.extract_ocv from its ocv-test datasets."
+        )
+    return campaign.ocv
+
+
+def default_knots(tests: Sequence[Test], margin: float = 0.02) -> np.ndarray:
+    """The paper's knots every 10 % SoC, kept where every temperature's fit tests cover them."""
+    from .data import soc
+
+    by_temp: dict[float, list[np.ndarray]] = {}
+    for t in tests:
+        by_temp.setdefault(t.temperature_c, []).append(soc(t))
+    lo = max(min(float(z.min()) for z in zs) for zs in by_temp.values())
+    hi = min(max(float(z.max()) for z in zs) for zs in by_temp.values())
+    knots = np.array([k for k in DEFAULT_KNOTS if lo + margin < k < hi - margin])
+    if knots.size == 0:
+        raise LpvjaxError(
+            f"the fit tests cover SoC only [{lo:.3f}, {hi:.3f}] at some temperature, too little for any "
+            "default knot; pass soc_knots explicitly."
+        )
+    return knots
+
+
+class CampaignFit(eqx.Module):
+    """Result of :func:`fit_campaign`: the LPV model and the isothermal results."""
+
+    model: LPVModel
+    isothermal: tuple[IsothermalResult, ...]
+    order: int = eqx.field(static=True)
+    order_votes: tuple[tuple[float, int], ...] = eqx.field(static=True)
+
+
+def fit_campaign(
+    campaign: Campaign,
+    *,
+    order: int | None = None,
+    max_order: int = 6,
+    soc_knots: Sequence[float] | None = None,
+    block_rows: int = 10,
+    method: str = "n4sid",
+    period_s: float | None = 1.0,
+    progress: Callable[[str], None] | None = None,
+) -> CampaignFit:
+    """Identify every temperature of ``campaign`` and interpolate into one LPV model.
+
+    With ``order=None`` each temperature picks its order from its singular
+    values; the most frequent choice (the lower on a tie) becomes the common
+    order and the temperatures that chose otherwise are identified again
+    with it.  ``soc_knots`` default to every 10 % inside the SoC range that
+    all temperatures cover.
+    """
+    ocv = campaign_ocv(campaign)
+    fit_tests = campaign.select(role="fit")
+    if not fit_tests:
+        raise LpvjaxError(f"{campaign.path or 'campaign'}: has no dataset with role 'fit'.")
+    knots = np.asarray(soc_knots, float) if soc_knots is not None else default_knots(fit_tests)
+    say = progress or (lambda msg: None)
+    temps = sorted({t.temperature_c for t in fit_tests})
+    results: dict[float, IsothermalResult] = {}
+    for temp in temps:
+        say(f"identifying {temp:g} degC ...")
+        results[temp] = identify_isothermal(
+            campaign.select(role="fit", temperature_c=temp), ocv, knots, order=order,
+            max_order=max_order, block_rows=block_rows, method=method, period_s=period_s,
+        )
+    votes = tuple((temp, results[temp].model.order) for temp in temps)
+    if order is None:
+        counts = Counter(o for _, o in votes)
+        common = min(counts, key=lambda o: (-counts[o], o))
+        for temp, o in votes:
+            if o != common:
+                say(f"re-identifying {temp:g} degC with the common order {common} (it chose {o}) ...")
+                results[temp] = identify_isothermal(
+                    campaign.select(role="fit", temperature_c=temp), ocv, knots, order=common,
+                    max_order=max_order, block_rows=block_rows, method=method, period_s=period_s,
+                )
+    else:
+        common = order
+    iso = tuple(results[t] for t in temps)
+    model = from_isothermal([r.model for r in iso])
+    return CampaignFit(model, iso, int(common), votes)
+
+
+class TestScore(eqx.Module):
+    """RMS voltage error (mV) of a model on one test."""
+
+    __test__ = False  # not a pytest test class
+
+    file: str = eqx.field(static=True)
+    role: str = eqx.field(static=True)
+    temperature_c: float
+    rms_mv: float
+    rms_mv_soc_5_95: float
+
+    def as_dict(self) -> dict:
+        return {
+            "file": self.file,
+            "role": self.role,
+            "temperature_c": self.temperature_c,
+            "rms_mv": self.rms_mv,
+            "rms_mv_soc_5_95": self.rms_mv_soc_5_95,
+        }
+
+
+def rms_errors(model: LPVModel, test: Test, ocv: OCVTable, *, extrapolate: bool = False) -> TestScore:
+    """Simulate ``model`` on ``test`` from a zero state; RMS (mV) overall and over SoC 5-95 %."""
+    sim = simulate(model, test, ocv, extrapolate=extrapolate)
+    err = np.asarray(sim.voltage_v) - test.voltage_v
+    mid = (sim.soc >= 0.05) & (sim.soc <= 0.95)
+    rms_mid = float(1e3 * np.sqrt(np.mean(err[mid] ** 2))) if mid.any() else float("nan")
+    name = test.source.rsplit("/", 1)[-1]
+    return TestScore(name, test.role, test.temperature_c, float(1e3 * np.sqrt(np.mean(err**2))), rms_mid)
+
+
+def validate_campaign(
+    model: LPVModel, campaign: Campaign, *, extrapolate: bool = False, roles: Sequence[str] = ("fit", "validate")
+) -> list[TestScore]:
+    """RMS errors of ``model`` on every test of ``campaign`` with one of ``roles``."""
+    ocv = campaign_ocv(campaign)
+    tests = [t for t in campaign.tests if t.role in roles]
+    check_temperatures(model, [t.temperature_c for t in tests], extrapolate=extrapolate, what=campaign.path or "campaign")
+    return [rms_errors(model, t, ocv, extrapolate=extrapolate) for t in tests]

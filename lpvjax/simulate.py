@@ -1,0 +1,124 @@
+"""Differentiable simulation of the LPV model (``lax.scan``, jitted).
+
+:func:`lpv_overvoltage` is the pure core (differentiable, no host work, one
+array carried by the scan); :func:`simulate` wraps it for one
+:class:`~lpvjax.data.Test` with the host-side checks and the OCV.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from .data import soc
+from .errors import LpvjaxError
+from .model import check_temperatures
+from .ocv import check_coverage
+
+
+# --------------------------------------------------------------------------
+# the LPV model over (SoC, temperature, direction)
+
+
+class Simulation(eqx.Module):
+    """Simulated response of an :class:`~lpvjax.model.LPVModel` to one test.
+
+    Attributes:
+        time_s: sample times (s).
+        voltage_v: simulated terminal voltage (V).
+        overvoltage_v: simulated over-voltage ``V - OCV`` (V).
+        states_v: RC-branch voltages (V, positive on discharge), shape (N, n).
+        soc: coulomb-counted SoC.
+        temperature_c: temperature used at each sample (degC).
+    """
+
+    time_s: np.ndarray
+    voltage_v: Array
+    overvoltage_v: Array
+    states_v: Array
+    soc: np.ndarray
+    temperature_c: np.ndarray
+
+
+def lpv_overvoltage(
+    model,
+    dt_s: Float[Array, " N"],
+    current_a: Float[Array, " N"],
+    z: Float[Array, " N"],
+    temperature_c: Float[Array, " N"],
+    x0: Float[Array, " n"],
+    *,
+    extrapolate: bool = False,
+) -> tuple[Float[Array, " N"], Float[Array, "N n"]]:
+    """Over-voltage (V) and branch voltages (V) of an LPV model; pure, differentiable, jittable.
+
+    Sample ``k`` holds current ``i_k`` for ``dt_k`` seconds; branch k is
+    discretised exactly: ``x+ = exp(-dt/tau) x + R (1 - exp(-dt/tau)) i``;
+    ``y = -sum(x) - R0 i``.  Resistances are evaluated at each sample's SoC,
+    temperature and current direction.
+    """
+    discharge = current_a > 0
+    r0 = []
+    rk = []
+    for d in (0, 1):
+        a, b, tau = model.resistances(z, temperature_c, d, extrapolate=extrapolate)
+        r0.append(a)
+        rk.append(b)
+    r0 = jnp.where(discharge, r0[1], r0[0])
+    r = jnp.where(discharge[:, None], rk[1], rk[0])
+    lam = jnp.exp(-dt_s[:, None] / tau)
+    drive = r * (1.0 - lam) * current_a[:, None]
+
+    def step(x, inputs):
+        lk, gk = inputs
+        return lk * x + gk, x
+
+    _, xs = jax.lax.scan(step, x0, (lam, drive))
+    return -jnp.sum(xs, axis=1) - r0 * current_a, xs
+
+
+_lpv_overvoltage_jit = eqx.filter_jit(lpv_overvoltage)
+
+
+def sample_periods(time_s: np.ndarray) -> np.ndarray:
+    """Hold time of each sample (s): ``t_{k+1} - t_k``, the last repeating the one before."""
+    dt = np.diff(time_s)
+    return np.concatenate([dt, dt[-1:]])
+
+
+def simulate(
+    model,
+    test,
+    ocv,
+    *,
+    x0: ArrayLike | None = None,
+    use_measured_temperature: bool = False,
+    extrapolate: bool = False,
+) -> Simulation:
+    """Simulate ``model`` on ``test`` (its current, time stamps and SoC) with OCV table ``ocv``.
+
+    The initial branch voltages ``x0`` (V) default to zero (a test that starts
+    after a long rest).  The temperature is the test's soak temperature, or
+    its measured temperature when ``use_measured_temperature`` (then it may
+    vary in time).  Temperatures outside the model's grid and SoC outside
+    the OCV table are errors unless ``extrapolate``.
+    """
+    z = soc(test)
+    if use_measured_temperature:
+        if test.measured_temperature_c is None:
+            raise LpvjaxError(f"{test.source}: has no measured temperature column; use the soak temperature.")
+        temp = np.asarray(test.measured_temperature_c, np.float64)
+    else:
+        temp = np.full_like(z, test.temperature_c)
+    check_temperatures(model, [float(temp.min()), float(temp.max())], extrapolate=extrapolate, what=test.source)
+    check_coverage(ocv, z, temp, extrapolate=extrapolate, source=test.source)
+    x0 = jnp.zeros(model.order) if x0 is None else jnp.asarray(x0, jnp.float64)
+    y, xs = _lpv_overvoltage_jit(
+        model, jnp.asarray(sample_periods(test.time_s)), jnp.asarray(test.current_a), jnp.asarray(z),
+        jnp.asarray(temp), x0, extrapolate=extrapolate,
+    )
+    v = ocv(z, temp, extrapolate=extrapolate) + y
+    return Simulation(test.time_s, v, y, xs, z, temp)
