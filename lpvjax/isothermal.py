@@ -124,7 +124,7 @@ def equivalent_circuit(model: IsothermalModel, soc_grid: ArrayLike | None = None
     z = np.linspace(0.0, 1.0, 101) if soc_grid is None else np.asarray(soc_grid, float)
     tau = -model.dt_s / np.log(lam)
     r0 = np.stack([-model.feedthrough(z, d) for d in DIRECTIONS])
-    r = np.stack([model.input_gain(z, d) / (1.0 - lam) for d in DIRECTIONS], axis=1).transpose(2, 0, 1)
+    r = np.stack([model.input_gain(z, d) / (1.0 - lam) for d in DIRECTIONS], axis=1).transpose(2, 1, 0)
     with np.errstate(divide="ignore"):
         c = tau[:, None, None] / r
     return EquivalentCircuit(z, r0, tau, r, c)
