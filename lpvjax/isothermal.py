@@ -165,14 +165,22 @@ def prepare(test: Test, ocv: OCVTable, knots: np.ndarray, period_s: float) -> Pr
 
 
 def _check_knots_covered(knots: np.ndarray, data: Sequence[Prepared]) -> None:
+    """Knots at or above the highest SoC are never excited; two or more at or below the lowest
+    SoC give splines that differ by a constant on every sample (collinear)."""
     zmin = min(float(p.z.min()) for p in data)
     zmax = max(float(p.z.max()) for p in data)
-    outside = knots[(knots <= zmin) | (knots >= zmax)]
-    if outside.size:
+    above = knots[knots >= zmax]
+    if above.size:
         raise LpvjaxError(
-            f"soc_knots {outside.tolist()} lie outside the SoC range covered by the tests "
-            f"[{zmin:.3f}, {zmax:.3f}]; a knot there cannot be identified. Remove them or choose "
-            f"knots inside ({zmin:.3f}, {zmax:.3f})."
+            f"soc_knots {above.tolist()} lie at or above the highest SoC in the tests ({zmax:.3f}); a "
+            f"knot there is never excited. Remove them or choose knots below {zmax:.3f}."
+        )
+    below = knots[knots <= zmin]
+    if below.size > 1:
+        raise LpvjaxError(
+            f"soc_knots {below.tolist()} all lie at or below the lowest SoC in the tests ({zmin:.3f}); "
+            "their splines differ by a constant on every sample, so they cannot be told apart. Keep at "
+            "most one knot at or below the lowest SoC."
         )
 
 

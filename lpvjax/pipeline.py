@@ -36,7 +36,12 @@ def campaign_ocv(campaign: Campaign) -> OCVTable:
 
 
 def default_knots(tests: Sequence[Test], margin: float = 0.02) -> np.ndarray:
-    """The paper's knots every 10 % SoC, kept where every temperature's fit tests cover them."""
+    """The paper's knots every 10 % SoC that every temperature's fit tests can identify.
+
+    A knot must lie below the highest SoC reached (by ``margin``); of the
+    knots at or below the lowest SoC only the highest is kept (below the data
+    the others would be collinear with it).
+    """
     from .data import soc
 
     by_temp: dict[float, list[np.ndarray]] = {}
@@ -44,7 +49,9 @@ def default_knots(tests: Sequence[Test], margin: float = 0.02) -> np.ndarray:
         by_temp.setdefault(t.temperature_c, []).append(soc(t))
     lo = max(min(float(z.min()) for z in zs) for zs in by_temp.values())
     hi = min(max(float(z.max()) for z in zs) for zs in by_temp.values())
-    knots = np.array([k for k in DEFAULT_KNOTS if lo + margin < k < hi - margin])
+    knots = np.array([k for k in DEFAULT_KNOTS if k < hi - margin])
+    under = knots[knots <= lo + 1e-9]
+    knots = knots[knots >= (under.max() if under.size else -np.inf)]
     if knots.size == 0:
         raise LpvjaxError(
             f"the fit tests cover SoC only [{lo:.3f}, {hi:.3f}] at some temperature, too little for any "
