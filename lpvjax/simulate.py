@@ -15,7 +15,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .data import soc
 from .errors import LpvjaxError
-from .model import check_temperatures
+from .model import _basis, check_temperatures
 from .ocv import check_coverage
 
 
@@ -58,17 +58,21 @@ def lpv_overvoltage(
     Sample ``k`` holds current ``i_k`` for ``dt_k`` seconds; branch k is
     discretised exactly: ``x+ = exp(-dt/tau) x + R (1 - exp(-dt/tau)) i``;
     ``y = -sum(x) - R0 i``.  Resistances are evaluated at each sample's SoC,
-    temperature and current direction.
+    temperature and current direction.  ``temperature_c`` is a scalar for an
+    isothermal test (the model is then evaluated once, which keeps forward-
+    mode Jacobians small) or one value per sample.
     """
-    discharge = current_a > 0
-    r0 = []
-    rk = []
-    for d in (0, 1):
-        a, b, tau = model.resistances(z, temperature_c, d, extrapolate=extrapolate)
-        r0.append(a)
-        rk.append(b)
-    r0 = jnp.where(discharge, r0[1], r0[0])
-    r = jnp.where(discharge[:, None], rk[1], rk[0])
+    log_tau, rc, r0c = model.at_temperature(temperature_c, extrapolate=extrapolate)
+    basis = _basis(z, model.knots)  # (N, s+1)
+    on_d = (current_a > 0).astype(basis.dtype)[:, None]
+    b_c, b_d = basis * (1.0 - on_d), basis * on_d  # the direction picks the coefficient set
+    if jnp.ndim(temperature_c) == 0:  # one temperature: evaluate the model once, then matmuls
+        r0 = b_c @ r0c[0] + b_d @ r0c[1]
+        r = b_c @ rc[:, 0, :].T + b_d @ rc[:, 1, :].T
+    else:
+        r0 = jnp.einsum("ts,ts->t", b_c, r0c[:, 0]) + jnp.einsum("ts,ts->t", b_d, r0c[:, 1])
+        r = jnp.einsum("ts,tks->tk", b_c, rc[:, :, 0]) + jnp.einsum("ts,tks->tk", b_d, rc[:, :, 1])
+    tau = jnp.exp(log_tau)
     lam = jnp.exp(-dt_s[:, None] / tau)
     drive = r * (1.0 - lam) * current_a[:, None]
 

@@ -1,0 +1,89 @@
+"""Isothermal test response with analytic forward sensitivities (``jax.custom_jvp``).
+
+For one test at one temperature the LPV over-voltage is, with node basis
+``h_t`` (direction one-hot times the SoC hat functions, shape (2, s+1)):
+
+    x_k[t+1] = lam_k[t] x_k[t] + (1 - lam_k[t]) i_t <h_t, Rn_k>,   lam_k[t] = exp(-dt_t / tau_k)
+    y[t]     = -sum_k x_k[t] - i_t <h_t, R0n>
+
+The parameters are ``theta = (log_tau (n,), Rn (n, 2, s+1), R0n (2, s+1), x0 (n,))``.
+Its Jacobian follows from the sensitivity recursions, run in the same scan:
+
+    dx_k/dRn_k  : Q[t+1] = lam Q[t] + (1 - lam) i_t h_t
+    dx_k/dlogtau: s[t+1] = lam s[t] + lam (dt / tau) (x[t] - i_t <h_t, Rn_k>)
+    dx_k/dx0_k  : p[t+1] = lam p[t],   p[0] = 1
+
+so a forward-mode Jacobian costs one scan with a carry of n (2 (s+1) + 3)
+numbers instead of one scan per parameter.  The JVP is ``S @ dtheta`` with
+``S`` from that scan: linear in the tangent, so it linearises and transposes
+like any JAX function.  (A ``custom_jvp``, not a ``custom_vjp``: forward-mode
+Jacobians keep working.)
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+Theta = tuple[Array, Array, Array, Array]
+
+
+def _scan(theta: Theta, dt: Array, current: Array, h: Array, with_sensitivity: bool):
+    log_tau, rn, r0n, x0 = theta
+    n = log_tau.shape[0]
+    tau = jnp.exp(log_tau)
+    lam = jnp.exp(-dt[:, None] / tau)  # (N, n)
+    r_t = jnp.einsum("tds,kds->tk", h, rn)  # branch resistance at each sample (N, n)
+    drive = (1.0 - lam) * current[:, None]
+    if not with_sensitivity:
+
+        def step(x, inp):
+            lk, dk, rk = inp
+            return lk * x + dk * rk, x
+
+        _, xs = jax.lax.scan(step, x0, (lam, drive, r_t))
+        return -xs.sum(1) - current * jnp.einsum("tds,ds->t", h, r0n), None
+
+    hflat = h.reshape(h.shape[0], -1)  # (N, 2(s+1))
+    m2 = hflat.shape[1]
+    dlam = lam * dt[:, None] / tau  # d lam / d log tau
+
+    def step(carry, inp):
+        x, q, s, p = carry
+        lk, dk, rk, dlk, hk, ik = inp
+        out = carry
+        x_new = lk * x + dk * rk
+        q_new = lk[:, None] * q + (dk[:, None] * hk[None, :])
+        s_new = lk * s + dlk * (x - ik * rk)
+        return (x_new, q_new, s_new, lk * p), out
+
+    init = (x0, jnp.zeros((n, m2)), jnp.zeros(n), jnp.ones(n))
+    _, (xs, qs, ss, ps) = jax.lax.scan(step, init, (lam, drive, r_t, dlam, hflat, current))
+    y = -xs.sum(1) - current * (hflat @ r0n.ravel())
+    sens = jnp.concatenate([-ss, -qs.reshape(qs.shape[0], -1), -current[:, None] * hflat, -ps], axis=1)
+    return y, sens
+
+
+@jax.custom_jvp
+def isothermal_response(theta: Theta, dt: Float[Array, " N"], current: Float[Array, " N"], h: Float[Array, "N 2 s1"]):
+    """Over-voltage (V) of one isothermal test for local parameters ``theta`` (see module doc)."""
+    return _scan(theta, dt, current, h, with_sensitivity=False)[0]
+
+
+@isothermal_response.defjvp
+def _isothermal_response_jvp(primals, tangents):
+    theta, dt, current, h = primals
+    dtheta = tangents[0]
+    y, sens = _scan(theta, dt, current, h, with_sensitivity=True)
+    flat = jnp.concatenate([t.ravel() for t in dtheta])
+    return y, sens @ flat
+
+
+def node_basis(z: Array, current: Array, m_inv: Array, knots: Array) -> Float[Array, "N 2 s1"]:
+    """``h_t``: hat functions of SoC on the nodes (knots and 1) times the direction one-hot."""
+    from .model import _basis
+
+    phi = _basis(z, knots) @ m_inv  # (N, s+1): R(z) = phi . node_values
+    on_d = (current > 0).astype(phi.dtype)[:, None]
+    return jnp.stack([phi * (1.0 - on_d), phi * on_d], axis=1)

@@ -1,0 +1,364 @@
+"""Joint multi-temperature refinement of an LPV model (paper step 6).
+
+The subspace step identifies each temperature on its own; :func:`refine`
+fits all temperatures at once by Levenberg-Marquardt
+(``optimistix.least_squares``) on the open-loop simulation error of every
+test, through the differentiable simulator (:mod:`lpvjax.simulate`).
+
+Parameters, chosen so that the model stays physical by construction:
+
+- ``log_tau[t, k]``: log time constants at each temperature knot (tau > 0,
+  so every branch is stable for any sampling period);
+- ``log_r[t, k, d, j]`` and ``log_r0[t, d, j]``: log branch and series
+  resistances at the SoC *nodes* (the knots plus SoC 1), per temperature
+  knot and direction; the resistance is linear between nodes, constant below
+  the first, so it is positive everywhere;
+- ``x0[e, k]``: each test's initial branch voltages (optional), in units of
+  10 mV.
+
+The cost is ``mean over samples of (error / 1 mV)^2`` (so it reads as a
+squared RMS in mV) plus optional smoothness penalties on the second
+differences of the log parameters across SoC nodes and across temperature
+knots.  The input model is never modified; an unconverged or failed solve
+returns the best model found with its status.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Callable, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Float
+
+from .data import Test, soc
+from .errors import LpvjaxError
+from .model import LPVModel, check_temperatures
+from .ocv import OCVTable, check_coverage
+from ._sensitivity import isothermal_response, node_basis
+from .simulate import sample_periods
+
+_X0_SCALE = 0.01  # V per unit of the x0 parameter
+_V_SCALE = 1e-3  # residuals in units of 1 mV
+
+
+class RefineParams(eqx.Module):
+    """The free parameters of :func:`refine` (see the module docstring)."""
+
+    log_tau: Float[Array, "n_T n"]
+    log_r: Float[Array, "n_T n 2 s1"]
+    log_r0: Float[Array, "n_T 2 s1"]
+    x0: Float[Array, "n_e n"]
+
+
+def node_matrix(knots: np.ndarray) -> np.ndarray:
+    """``M`` with ``values_at_nodes = M @ spline_coefficients``; nodes are the knots and SoC 1."""
+    nodes = np.concatenate([knots, [1.0]])
+    return np.concatenate([np.ones((nodes.size, 1)), np.maximum(nodes[:, None] - knots[None, :], 0.0)], axis=1)
+
+
+def _log_nodes(coef: np.ndarray, M: np.ndarray, what: str, warn: list[str]) -> np.ndarray:
+    """Log of the resistance at the nodes; non-positive values are raised to a floor, and said so."""
+    vals = coef @ M.T
+    floor = 1e-6
+    bad = vals <= floor
+    if np.any(bad):
+        warn.append(
+            f"{int(bad.sum())} node value(s) of {what} were <= {floor:g} ohm in the starting model (min "
+            f"{vals.min():.3g} ohm) and start from {floor:g} ohm: log-parameterised resistances must be "
+            "positive."
+        )
+        vals = np.where(bad, floor, vals)
+    return np.log(vals)
+
+
+def to_params(model: LPVModel, n_tests: int, warn: list[str] | None = None) -> RefineParams:
+    """Parameters of ``model`` (resistances at the SoC nodes), with zero initial states."""
+    warn = [] if warn is None else warn
+    M = node_matrix(np.asarray(model.knots))
+    return RefineParams(
+        jnp.asarray(model.log_tau),
+        jnp.asarray(_log_nodes(np.asarray(model.r_coef), M, "R_k", warn)),
+        jnp.asarray(_log_nodes(np.asarray(model.r0_coef), M, "R0", warn)),
+        jnp.zeros((n_tests, model.order)),
+    )
+
+
+def to_model(params: RefineParams, template: LPVModel, m_inv: Array) -> LPVModel:
+    """The :class:`LPVModel` of ``params`` (grid and knots from ``template``)."""
+    return LPVModel(
+        template.temperatures_c,
+        template.knots,
+        params.log_tau,
+        jnp.exp(params.log_r) @ m_inv.T,
+        jnp.exp(params.log_r0) @ m_inv.T,
+    )
+
+
+class Batch(eqx.Module):
+    """Tests padded to one length for ``vmap``: arrays (n_tests, N_max), mask 1 on real samples.
+
+    ``temperature`` is one soak temperature per test (n_tests,)."""
+
+    dt: Array
+    current: Array
+    z: Array
+    temperature: Array
+    y: Array
+    mask: Array
+    weight: Array
+    h: Array
+    t_index: Array
+    t_weight: Array
+    n_samples: np.ndarray
+    sources: tuple[str, ...] = eqx.field(static=True)
+
+
+def make_batch(
+    tests: Sequence[Test], ocv: OCVTable, weights: Sequence[float] | None, extrapolate: bool, model: LPVModel
+) -> Batch:
+    """Stack tests (zero current, mask 0 past their end) with their measured over-voltage."""
+    n_max = max(t.n_samples for t in tests)
+    if weights is not None and len(weights) != len(tests):
+        raise LpvjaxError(f"weights has {len(weights)} entries for {len(tests)} tests; give one per test.")
+    rows = {k: np.zeros((len(tests), n_max)) for k in ("dt", "current", "z", "y", "mask")}
+    for e, t in enumerate(tests):
+        n = t.n_samples
+        z = soc(t)
+        temp = np.full(n, t.temperature_c)
+        check_coverage(ocv, z, temp, extrapolate=extrapolate, source=t.source)
+        rows["dt"][e] = 1.0
+        rows["dt"][e, :n] = sample_periods(t.time_s)
+        rows["current"][e, :n] = t.current_a
+        rows["z"][e] = z[-1]
+        rows["z"][e, :n] = z
+        rows["y"][e, :n] = t.voltage_v - np.asarray(ocv(z, temp, extrapolate=extrapolate))
+        rows["mask"][e, :n] = 1.0
+    w = np.ones(len(tests)) if weights is None else np.asarray(weights, float)
+    if np.any(~np.isfinite(w)) or np.any(w < 0):
+        raise LpvjaxError(f"weights {w.tolist()} must be finite and non-negative.")
+    knots = np.asarray(model.knots)
+    m_inv = jnp.asarray(np.linalg.inv(node_matrix(knots)))
+    h = jax.vmap(node_basis, in_axes=(0, 0, None, None))(
+        jnp.asarray(rows["z"]), jnp.asarray(rows["current"]), m_inv, jnp.asarray(knots))
+    grid = np.asarray(model.temperatures_c)
+    temps = np.array([t.temperature_c for t in tests])
+    if grid.size == 1:
+        t_index, t_weight = np.zeros(len(tests), int), np.zeros(len(tests))
+    else:
+        t_index = np.clip(np.searchsorted(grid, temps, side="right") - 1, 0, grid.size - 2)
+        t_weight = (temps - grid[t_index]) / (grid[t_index + 1] - grid[t_index])
+    return Batch(
+        *(jnp.asarray(rows[k]) for k in ("dt", "current", "z")),
+        jnp.asarray(temps),
+        *(jnp.asarray(rows[k]) for k in ("y", "mask")),
+        jnp.asarray(w), h, jnp.asarray(t_index), jnp.asarray(t_weight),
+        np.array([t.n_samples for t in tests]), tuple(t.source for t in tests),
+    )
+
+
+def _second_diff(x: Array, axis: int) -> Array:
+    if x.shape[axis] < 3:
+        return jnp.zeros((0,))
+    a = jnp.moveaxis(x, axis, 0)
+    return (a[2:] - 2.0 * a[1:-1] + a[:-2]).ravel()
+
+
+def local_parameters(params: RefineParams, batch: Batch) -> tuple[Array, Array, Array, Array]:
+    """Each test's parameters at its own temperature: ``(log_tau, R nodes, R0 nodes, x0)``, batched.
+
+    Node values (not their logs) are interpolated linearly in temperature,
+    like the spline coefficients of :class:`LPVModel`; ``log_tau`` likewise.
+    """
+    a, w = batch.t_index, batch.t_weight
+    b = jnp.minimum(a + 1, params.log_tau.shape[0] - 1)
+
+    def lerp(x, wx):
+        wx = wx.reshape(wx.shape + (1,) * (x.ndim - 1))
+        return x[a] * (1.0 - wx) + x[b] * wx
+
+    return (
+        lerp(params.log_tau, w),
+        lerp(jnp.exp(params.log_r), w),
+        lerp(jnp.exp(params.log_r0), w),
+        params.x0 * _X0_SCALE,
+    )
+
+
+def residuals(
+    params: RefineParams,
+    batch: Batch,
+    smooth_soc: Array,
+    smooth_temperature: Array,
+) -> Array:
+    """All residuals: per-sample errors (units of 1 mV, scaled by 1/sqrt(total samples)), penalties."""
+    theta = local_parameters(params, batch)
+    y_sim = jax.vmap(isothermal_response)(theta, batch.dt, batch.current, batch.h)
+    n_total = jnp.sum(batch.mask * (batch.weight[:, None] > 0))
+    scale = jnp.sqrt(batch.weight)[:, None] * batch.mask / (_V_SCALE * jnp.sqrt(n_total))
+    parts = [((y_sim - batch.y) * scale).ravel()]
+    ws, wt = jnp.sqrt(smooth_soc), jnp.sqrt(smooth_temperature)
+    parts += [ws * _second_diff(params.log_r, 3), ws * _second_diff(params.log_r0, 2)]
+    parts += [wt * _second_diff(p, 0) for p in (params.log_tau, params.log_r, params.log_r0)]
+    return jnp.concatenate(parts)
+
+
+class RefineResult(eqx.Module):
+    """Outcome of :func:`refine`.
+
+    Attributes:
+        model: the refined model (the best found; the input model if nothing improved it).
+        initial_states_v: estimated initial branch voltages per test (V), shape (n_tests, n).
+        rms_before_mv, rms_after_mv: open-loop RMS error (mV) per test before and after.
+        sources: the test of each RMS entry.
+        status: ``"converged"``, ``"max-steps"``, ``"failed: ..."`` or ``"no-improvement"``.
+        n_steps: LM steps taken.
+        cost_before, cost_after: the least-squares cost (squared RMS in mV plus penalties).
+        seconds: wall time of the solve, compile included.
+        notes: warnings raised while setting up the problem.
+    """
+
+    model: LPVModel
+    initial_states_v: np.ndarray
+    rms_before_mv: np.ndarray
+    rms_after_mv: np.ndarray
+    sources: tuple[str, ...] = eqx.field(static=True)
+    status: str = eqx.field(static=True)
+    n_steps: int
+    cost_before: float
+    cost_after: float
+    seconds: float
+    notes: tuple[str, ...] = eqx.field(static=True, default=())
+
+    @property
+    def converged(self) -> bool:
+        return self.status == "converged"
+
+
+class _Problem(eqx.Module):
+    """Everything the residual function needs besides the parameters."""
+
+    batch: Batch
+    smooth_soc: Array
+    smooth_temperature: Array
+    x0_on: Array
+
+
+def _problem_residuals(params: RefineParams, prob: _Problem) -> Array:
+    params = eqx.tree_at(lambda q: q.x0, params, params.x0 * prob.x0_on)
+    return residuals(params, prob.batch, prob.smooth_soc, prob.smooth_temperature)
+
+
+@eqx.filter_jit
+def _cost_and_rms(params: RefineParams, prob: _Problem) -> tuple[Array, Array]:
+    """Least-squares cost and the unweighted open-loop RMS error (mV) of every test."""
+    params = eqx.tree_at(lambda q: q.x0, params, params.x0 * prob.x0_on)
+    res = residuals(params, prob.batch, prob.smooth_soc, prob.smooth_temperature)
+    b = prob.batch
+    y = jax.vmap(isothermal_response)(local_parameters(params, b), b.dt, b.current, b.h)
+    rms = 1e3 * jnp.sqrt(jnp.sum(((y - b.y) * b.mask) ** 2, axis=1) / jnp.sum(b.mask, axis=1))
+    return jnp.sum(res**2), rms
+
+
+_progress_sink: list[Callable[[int, float], None]] = []
+
+
+def _emit(step, cost) -> None:
+    for f in _progress_sink:
+        f(int(step), float(cost))
+
+
+def _verbose(**kw) -> None:
+    jax.debug.callback(_emit, kw["num_steps"][1], kw["loss_last_accepted_step"][1])
+
+
+def _print_progress(step: int, cost: float) -> None:
+    print(f"  refine step {step:4d}  cost {cost:.6g}", flush=True)
+
+
+@eqx.filter_jit
+def _solve(solver, params0: RefineParams, prob: _Problem, max_steps: int):
+    return optx.least_squares(
+        _problem_residuals, solver, params0, args=prob, options={"jac": "fwd"}, max_steps=max_steps, throw=False
+    )
+
+
+def refine(
+    model: LPVModel,
+    tests: Sequence[Test],
+    ocv: OCVTable,
+    *,
+    weights: Sequence[float] | None = None,
+    smooth_soc: float = 0.0,
+    smooth_temperature: float = 0.0,
+    fit_initial_state: bool = True,
+    max_steps: int = 100,
+    rtol: float = 1e-6,
+    atol: float = 1e-8,
+    extrapolate: bool = False,
+    progress: bool | Callable[[int, float], None] = False,
+) -> RefineResult:
+    """Refine ``model`` on ``tests`` (all temperatures jointly) by Levenberg-Marquardt.
+
+    Args:
+        model: the starting model (e.g. from :func:`~lpvjax.pipeline.fit_campaign`); unchanged.
+        tests: the tests to fit, at temperatures inside the model's grid.
+        ocv: the OCV table.
+        weights: one non-negative weight per test (default 1); 0 excludes a test.
+        smooth_soc, smooth_temperature: weights of the second-difference
+            penalties on the log parameters across SoC nodes and temperature
+            knots (a unit penalty costs as much as 1 mV^2 of squared RMS).
+        fit_initial_state: also fit each test's initial branch voltages.
+        max_steps: LM step budget.
+        rtol, atol: optimistix convergence tolerances.
+        extrapolate: allow test temperatures outside the model's grid.
+        progress: True prints ``step``/``cost`` as it goes; a callable gets ``(step, cost)``.
+    """
+    tests = list(tests)
+    if not tests:
+        raise LpvjaxError("refine: no tests given.")
+    check_temperatures(model, [t.temperature_c for t in tests], extrapolate=extrapolate, what="refine")
+    notes: list[str] = []
+    params0 = to_params(model, len(tests), notes)
+    for msg in notes:
+        warnings.warn(msg, stacklevel=2)
+    m_inv = jnp.asarray(np.linalg.inv(node_matrix(np.asarray(model.knots))))
+    batch = make_batch(tests, ocv, weights, extrapolate, model)
+    prob = _Problem(batch, jnp.asarray(float(smooth_soc)), jnp.asarray(float(smooth_temperature)),
+                    jnp.asarray(1.0 if fit_initial_state else 0.0))
+    report = _print_progress if progress is True else (progress if callable(progress) else None)
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()),
+                                     verbose=_verbose if report else False)
+    t0 = time.perf_counter()
+    cost0, rms0 = (float(x) if x.ndim == 0 else np.asarray(x) for x in _cost_and_rms(params0, prob))
+    _progress_sink[:] = [report] if report else []
+    try:
+        sol = _solve(solver, params0, prob, int(max_steps))
+        p_best = sol.value
+        n_steps = int(sol.stats["num_steps"])
+        if sol.result == optx.RESULTS.successful:
+            status = "converged"
+        elif sol.result == optx.RESULTS.nonlinear_max_steps_reached:
+            status = "max-steps"
+        else:
+            status = f"failed: {sol.result}"
+        cost1, rms1 = (float(x) if x.ndim == 0 else np.asarray(x) for x in _cost_and_rms(p_best, prob))
+    except Exception as e:  # noqa: BLE001 - a failure inside the solve must not lose the starting model
+        p_best, n_steps, status, cost1, rms1 = params0, 0, f"failed: {type(e).__name__}: {e}", cost0, rms0
+    finally:
+        _progress_sink.clear()
+    if not np.isfinite(cost1) or cost1 > cost0:
+        status = f"no-improvement ({status})"
+        p_best, cost1, rms1 = params0, cost0, rms0
+    seconds = time.perf_counter() - t0
+    x0 = np.asarray(p_best.x0) * _X0_SCALE if fit_initial_state else np.zeros((len(tests), model.order))
+    return RefineResult(
+        to_model(p_best, model, m_inv), x0, rms0, rms1, batch.sources, status, n_steps, cost0, cost1, seconds,
+        tuple(notes),
+    )

@@ -1,0 +1,119 @@
+"""Refinement: analytic sensitivities against autodiff, recovery of a known model, failure handling."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from lpvjax._sensitivity import _scan, isothermal_response, node_basis
+from lpvjax.data import make_test, soc
+from lpvjax.errors import LpvjaxError
+from lpvjax.model import LPVModel
+from lpvjax.ocv import make_ocv_table
+from lpvjax.refine import local_parameters, make_batch, node_matrix, refine, to_model, to_params
+from lpvjax.simulate import lpv_overvoltage, sample_periods, simulate
+
+KNOTS = np.array([0.3, 0.6])
+OCV = make_ocv_table([0.0, 1.0], 25.0, [3.1, 3.5])
+
+
+def _truth() -> LPVModel:
+    """Two temperature knots, two branches, SoC- and direction-dependent resistances."""
+    s1 = len(KNOTS) + 1
+    log_tau = np.log([[20.0, 150.0], [12.0, 100.0]])
+    base = np.array([1.0, 0.5, -0.4])[None, None, None, :]  # spline coefficients shape
+    r = np.array([[0.006, 0.009], [0.003, 0.004]])[:, :, None, None] * np.array([1.1, 1.0])[None, None, :, None] * base
+    r0 = np.array([0.02, 0.01])[:, None, None] * np.array([1.2, 1.0])[None, :, None] * base[0, 0]
+    assert r.shape == (2, 2, 2, s1) and r0.shape == (2, 2, s1)
+    return LPVModel(jnp.array([0.0, 30.0]), jnp.asarray(KNOTS), jnp.asarray(log_tau), jnp.asarray(r), jnp.asarray(r0))
+
+
+def _tests(model, temps, n=3000, noise=2e-4, seed=0):
+    rng = np.random.default_rng(seed)
+    out = []
+    for k, temp in enumerate(temps):
+        t = np.arange(float(n))
+        mean = 0.6 * 3600 * 2.0 / n  # net discharge, SoC 0.9 -> ~0.3 over the test
+        i = mean + np.repeat(rng.uniform(-3.0, 3.0, n // 25), 25)
+        i[:100] = 0.0
+        probe = make_test(t, i, np.full(n, 3.3), temperature_c=temp, initial_soc=0.9, capacity_ah=2.0)
+        v = np.asarray(simulate(model, probe, OCV).voltage_v) + noise * rng.standard_normal(n)
+        out.append(make_test(t, i, v, temperature_c=temp, initial_soc=0.9, capacity_ah=2.0, source=f"t{k}.csv"))
+    return out
+
+
+def test_response_matches_simulator_and_autodiff():
+    model = _truth()
+    tests = _tests(model, [0.0, 12.0])
+    batch = make_batch(tests, OCV, None, False, model)
+    theta = local_parameters(to_params(model, 2), batch)
+    y = jax.vmap(isothermal_response)(theta, batch.dt, batch.current, batch.h)
+    for e, t in enumerate(tests):
+        ref, _ = lpv_overvoltage(model, jnp.asarray(sample_periods(t.time_s)), jnp.asarray(t.current_a),
+                                 jnp.asarray(soc(t)), jnp.asarray(t.temperature_c), jnp.zeros(2))
+        np.testing.assert_allclose(np.asarray(y[e]), np.asarray(ref), atol=1e-13)
+    # the analytic JVP equals autodiff of the plain recursion
+    th = jax.tree.map(lambda a: a[1], theta)
+    th = (th[0], th[1], th[2], jnp.array([0.01, -0.005]))
+    args = (batch.dt[1], batch.current[1], batch.h[1])
+    j_auto = jax.jacfwd(lambda p: _scan(p, *args, False)[0])(th)
+    j_custom = jax.jacfwd(lambda p: isothermal_response(p, *args))(th)
+    for a, b in zip(j_auto, j_custom):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-12 * float(jnp.max(jnp.abs(a))) + 1e-15)
+
+
+def test_node_parameterisation_round_trip():
+    model = _truth()
+    back = to_model(to_params(model, 1), model, jnp.asarray(np.linalg.inv(node_matrix(KNOTS))))
+    np.testing.assert_allclose(np.asarray(back.r_coef), np.asarray(model.r_coef), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(back.r0_coef), np.asarray(model.r0_coef), rtol=1e-12, atol=1e-15)
+
+
+def _perturbed(model, f_tau=1.25, f_r=0.85):
+    return eqx.tree_at(lambda m: (m.log_tau, m.r_coef, m.r0_coef), model,
+                       (model.log_tau + np.log(f_tau), model.r_coef * f_r, model.r0_coef * (2 - f_r)))
+
+
+def test_refine_recovers_known_model():
+    truth = _truth()
+    tests = _tests(truth, [0.0, 30.0])
+    start = _perturbed(truth)
+    before = [np.asarray(x).copy() for x in (start.log_tau, start.r_coef)]
+    res = refine(start, tests, OCV, max_steps=60)
+    assert res.status == "converged", res.status
+    # the input model is untouched
+    np.testing.assert_array_equal(np.asarray(start.log_tau), before[0])
+    np.testing.assert_array_equal(np.asarray(start.r_coef), before[1])
+    np.testing.assert_allclose(np.exp(np.asarray(res.model.log_tau)), np.exp(np.asarray(truth.log_tau)), rtol=0.02)
+    z = jnp.linspace(0.25, 0.85, 13)
+    for d in (0, 1):
+        r0_fit = np.asarray(res.model.resistances(z, 0.0, d)[0])
+        r0_true = np.asarray(truth.resistances(z, 0.0, d)[0])
+        np.testing.assert_allclose(r0_fit, r0_true, rtol=0.01)
+    assert np.all(res.rms_after_mv < 0.25) and np.all(res.rms_before_mv > 2.0)
+    assert res.cost_after < res.cost_before
+
+
+def test_unconverged_solve_keeps_best_and_says_so():
+    truth = _truth()
+    tests = _tests(truth, [0.0], n=1500)
+    start = _perturbed(truth)
+    res = refine(start, tests, OCV, max_steps=2)
+    assert res.status == "max-steps" and res.n_steps == 2 and not res.converged
+    assert res.cost_after <= res.cost_before  # LM only accepts improving steps
+
+
+def test_refine_bad_input():
+    truth = _truth()
+    tests = _tests(truth, [0.0], n=600)
+    with pytest.raises(LpvjaxError, match="weights has 2 entries for 1 tests"):
+        refine(truth, tests, OCV, weights=[1.0, 1.0])
+    hot = [eqx.tree_at(lambda t: t.temperature_c, tests[0], 45.0)]
+    with pytest.raises(LpvjaxError, match=r"\[45.0\] degC are outside the model's range \[0, 30\]"):
+        refine(truth, hot, OCV)
+    with pytest.raises(LpvjaxError, match="no tests"):
+        refine(truth, [], OCV)
+    narrow = make_ocv_table([0.5, 1.0], 25.0, [3.3, 3.5])
+    with pytest.raises(LpvjaxError, match="outside the OCV table's SoC range"):
+        refine(truth, tests, narrow)
