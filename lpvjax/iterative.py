@@ -153,17 +153,23 @@ def identify_iterative(
     period_s: float | None = 1.0,
     max_iterations: int = 20,
     rtol: float = 1e-4,
+    relaxation: float = 0.5,
 ) -> IterativeResult:
     """Picard iteration for ``A(p)``, ``C(p)`` starting from the isothermal model.
 
     ``schedule`` names the scheduling variables (``direction``, ``soc``,
     ``temperature``; ``temperature`` needs tests at several temperatures).
+    ``relaxation`` in (0, 1] damps the fixed-point step: the state estimate
+    fed to the next iteration is ``relaxation * x_new + (1 - relaxation) *
+    x_old`` (1 is the plain Picard step, which can oscillate).
     Stops when the RMS error changes by less than ``rtol`` (relative), when
     an iterate is unstable on the parameter range (rejected), when the error
     oscillates, or after ``max_iterations``.  The starting model is never
     lost: the result holds the best accepted iterate.
     """
     schedule = tuple(schedule)
+    if not 0.0 < relaxation <= 1.0:
+        raise LpvjaxError(f"relaxation = {relaxation!r} must lie in (0, 1]; 1 is the plain Picard step.")
     for name in schedule:
         if name not in SCHEDULES:
             raise LpvjaxError(f"unknown scheduling variable {name!r}; use any of {', '.join(SCHEDULES)}.")
@@ -211,7 +217,8 @@ def identify_iterative(
             message = (f"iteration {k}: A(p) has spectral radius {radius:.6f} >= 1 on the parameter range; "
                        "iterate rejected, returning the last stable one")
             break
-        rms, states = rms_and_states(cand)
+        rms, new_states = rms_and_states(cand)
+        states = [relaxation * xn + (1.0 - relaxation) * xo for xn, xo in zip(new_states, states)]
         history.append(rms)
         if rms < best_rms:
             best, best_rms = cand, rms
