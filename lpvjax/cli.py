@@ -81,8 +81,11 @@ def cmd_fit(args) -> int:
         progress=_say,
     )
     _print_fit(fit)
+    model, kind = fit.model, "subspace"
+    if args.refine:
+        model, kind = _refine_step(fit.model, campaign, args.max_steps)
     meta = {
-        "kind": "subspace",
+        "kind": kind,
         "cell": campaign.cell,
         "campaign": str(args.campaign),
         "order": fit.order,
@@ -91,9 +94,33 @@ def cmd_fit(args) -> int:
         "fit_rms_mv": {f"{r.model.temperature_c:g}": r.rms_mv.tolist() for r in fit.isothermal},
         "notes": [n for r in fit.isothermal for n in r.model.notes],
     }
-    save_model(fit.model, args.output, meta)
+    save_model(model, args.output, meta)
     _say(f"identified {len(fit.isothermal)} temperatures in {time.perf_counter() - t0:.1f} s; wrote {args.output}")
     return EXIT_OK
+
+
+def _refine_step(model, campaign, max_steps: int):
+    """Joint refinement on the campaign's fit tests; prints RMS before/after per test."""
+    from .pipeline import campaign_ocv
+    from .refine import refine
+
+    tests = campaign.select(role="fit")
+    _say(f"refining jointly on {len(tests)} fit tests (Levenberg-Marquardt, up to {max_steps} steps) ...")
+    res = refine(model, tests, campaign_ocv(campaign), max_steps=max_steps, progress=_progress_line)
+    _say("")
+    _print_table(
+        [[s.rsplit("/", 1)[-1], f"{b:.3f}", f"{a:.3f}"] for s, b, a in zip(res.sources, res.rms_before_mv, res.rms_after_mv)],
+        ["test", "RMS before/mV", "RMS after/mV"],
+    )
+    _say(f"refinement: {res.status} after {res.n_steps} steps, cost {res.cost_before:.5g} -> {res.cost_after:.5g}, "
+         f"{res.seconds:.1f} s")
+    if res.status.startswith(("failed", "no-improvement")):
+        raise FitFailed(f"refinement {res.status}; the subspace model was kept unchanged")
+    return res.model, "refined"
+
+
+def _progress_line(step: int, cost: float) -> None:
+    print(f"\r  step {step:3d}  cost {cost:.6g}", end="", file=sys.stderr, flush=True)
 
 
 def cmd_validate(args) -> int:
@@ -187,6 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--period", type=float, default=1.0, help="identification sampling period in s (default 1)")
     f.add_argument("--block-rows", type=int, default=10, help="subspace block rows i (default 10)")
     f.add_argument("--method", choices=("n4sid", "moesp"), default="n4sid")
+    f.add_argument("--refine", action="store_true", help="refine all temperatures jointly after identification")
+    f.add_argument("--max-steps", type=int, default=100, help="Levenberg-Marquardt step budget for --refine")
     f.add_argument("-o", "--output", required=True, help="model file to write (JSON)")
     f.set_defaults(func=cmd_fit)
 
