@@ -41,6 +41,7 @@ from .data import Test, soc
 from .errors import LpvjaxError
 from .model import LPVModel, check_temperatures
 from .ocv import OCVTable, check_coverage
+from ._lapack_threads import single_thread_lapack
 from ._sensitivity import isothermal_response, node_basis
 from .simulate import sample_periods
 
@@ -339,7 +340,8 @@ def refine(
     cost0, rms0 = (float(x) if x.ndim == 0 else np.asarray(x) for x in _cost_and_rms(params0, prob))
     _progress_sink[:] = [report] if report else []
     try:
-        sol = _solve(solver, params0, prob, int(max_steps))
+        with single_thread_lapack():
+            sol = _solve(solver, params0, prob, int(max_steps))
         p_best = sol.value
         n_steps = int(sol.stats["num_steps"])
         if sol.result == optx.RESULTS.successful:

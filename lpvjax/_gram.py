@@ -1,0 +1,398 @@
+"""Private: the Gram ``H H^T`` of the stacked block-Hankel data matrix, never forming ``H``.
+
+Notation.  ``w[t] = [u[t]; y[t]]`` (``d = m + l`` channels), ``b = 2 * block_rows`` block rows,
+``j = N - b + 1`` Hankel columns.  Column ``t`` of the block-Hankel matrix is
+``h_t = [w[t]; w[t+1]; ...; w[t+b-1]]``; its Gram in this *interleaved* order is made of the
+``d x d`` blocks
+
+    G[p, q] = sum_{t=0}^{j-1} w[t+p] w[t+q]^T,     0 <= p, q < b.
+
+Structure used (no Hankel, O(r^2 + r * chunk) memory, ``r = b d``):
+
+1. Lagged products over the whole record, ``L_k = sum_t w[t] w[t+k]^T`` for ``k < b``, from the
+   record cut into consecutive blocks of ``b`` samples, ``Z[s] = [w[sb]; ...; w[sb+b-1]]``:
+   ``P0 = sum_s Z[s] Z[s]^T`` and ``P1 = sum_s Z[s] Z[s+1]^T`` (two dense ``r x r`` GEMMs per
+   chunk of blocks, accumulated in a ``lax.fori_loop`` over chunks), then
+   ``L_k = sum_{p<b-k} P0[p, p+k] + sum_{p>=b-k} P1[p, p+k-b]``.
+2. First block row ``G[0, k] = L_k - sum_{t>=j} w[t] w[t+k]^T`` (O(b^2) tail terms).
+3. ``G[p+1, q+1] = G[p, q] - w[p] w[q]^T + w[j+p] w[j+q]^T``: the whole Gram is the block
+   Toeplitz matrix of the first block row plus diagonal cumulative sums of the
+   ``(b-1) x (b-1)`` block matrix of head/tail outer products.
+
+The record is fed in fixed-size *segments* (host slices, zero padded), so the jitted kernels
+are compiled once per segment shape, not once per record length, and device memory does not
+grow with ``N``.  All quantities are in the units of the data (no scaling here).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import _x64 as _x64  # noqa: F401
+
+
+# Segment length (samples) fed to one jitted call, and blocks per GEMM chunk.  Module-level so
+# tests can shrink them to exercise the multi-segment / multi-chunk paths on small data.
+SEG_SAMPLES = 1 << 16
+CHUNK_BLOCKS = 512
+LS_SUB = 32  # sub-block length of the two-level simulation-regressor kernel
+LS_SUBS = 32  # sub-blocks per chunk (chunk = LS_SUB * LS_SUBS samples)
+QR_CHUNK = 256  # Hankel columns per QR update in the fallback path
+
+
+def _next_pow2(x: int) -> int:
+    return 1 << max(0, int(x - 1).bit_length())
+
+
+def gram_plan(n_samples: int, b: int) -> tuple[int, int]:
+    """Blocks per segment buffer ``nbk`` and blocks per chunk ``cs`` for ``n_samples``."""
+    cs_max = max(1, CHUNK_BLOCKS)
+    nbk_max = max(cs_max, (SEG_SAMPLES // b) // cs_max * cs_max)
+    need = -(-n_samples // b)
+    if need >= nbk_max:
+        nbk = nbk_max
+    else:
+        nbk = min(_next_pow2(need), nbk_max)
+    cs = min(cs_max, nbk)
+    assert nbk % cs == 0
+    return nbk, cs
+
+
+def segments(arrays, seg_len: int, overlap: int, n: int):
+    """Yield ``(buffers, n_valid)``: consecutive windows of ``seg_len + overlap`` rows.
+
+    Window ``s`` starts at ``s * seg_len``; rows past the end of the record are zero.  A window
+    fully inside the record is a view (no host copy).
+    """
+    total = seg_len + overlap
+    start = 0
+    while start < n:
+        bufs = []
+        for a in arrays:
+            if start + total <= a.shape[0]:
+                bufs.append(a[start:start + total])
+            else:
+                buf = np.zeros((total, a.shape[1]), dtype=np.float64)
+                tail = a[start:]
+                buf[: tail.shape[0]] = tail
+                bufs.append(buf)
+        yield bufs, min(seg_len, n - start)
+        start += seg_len
+
+
+def stream(step, carry, arrays, seg_len: int, overlap: int, n: int):
+    """``carry = step(carry, device_buffers, n_valid)`` over the segments of a record.
+
+    At most two segments live on the device at once (JAX dispatch is asynchronous: without
+    the wait every segment's copy would be queued, i.e. the whole record copied).
+    """
+    prev = None
+    for bufs, nv in segments(arrays, seg_len, overlap, n):
+        if prev is not None:
+            jax.block_until_ready(prev)
+        dev = [jnp.asarray(buf) for buf in bufs]
+        carry = step(carry, dev, nv)
+        prev = carry
+        del dev
+    return carry
+
+
+# --------------------------------------------------------------------------------------------
+# jitted kernels
+# --------------------------------------------------------------------------------------------
+
+
+@partial(jax.jit, static_argnames=("b", "cs"))
+def lag_segment(acc, u_buf, y_buf, n_chunks, *, b: int, cs: int):
+    """Add one segment's block products ``P0 = sum Z[s] Z[s]^T``, ``P1 = sum Z[s] Z[s+1]^T``.
+
+    ``acc`` is ``(2, r, r)`` (``P0``, ``P1``), ``r = b (m + l)``, interleaved order; the segment
+    buffers hold ``nbk * b + b`` samples (the last ``b`` overlap the next segment); only the
+    first ``n_chunks`` chunks of ``cs`` blocks are visited (the rest is padding).
+    """
+    m = u_buf.shape[1]
+    l = y_buf.shape[1]
+    r = b * (m + l)
+    win_len = (cs + 1) * b
+
+    def body(c, acc):
+        start = c * (cs * b)
+        wu = lax.dynamic_slice_in_dim(u_buf, start, win_len)
+        wy = lax.dynamic_slice_in_dim(y_buf, start, win_len)
+        zt = jnp.concatenate([wu, wy], axis=1).reshape(cs + 1, r).T  # (r, cs + 1)
+        z0 = zt[:, :cs]
+        p0 = z0 @ z0.T
+        p1 = z0 @ zt[:, 1:].T
+        return acc + jnp.stack([p0, p1])
+
+    return lax.fori_loop(0, n_chunks, body, acc)
+
+
+def _lagged_products(p0, p1, b: int, d: int):
+    """``L_k = sum_t w[t] w[t+k]^T`` for ``k = 0..b-1`` from the block products; ``(b, d, d)``."""
+    p0r = p0.reshape(b, d, b, d).transpose(0, 2, 1, 3)
+    p1r = p1.reshape(b, d, b, d).transpose(0, 2, 1, 3)
+    k = np.arange(b)[:, None]
+    p = np.arange(b)[None, :]
+    q0 = p + k
+    q1 = p + k - b
+    pp = np.broadcast_to(p, (b, b))
+    t0 = jnp.where((q0 < b)[..., None, None], p0r[pp, np.clip(q0, 0, b - 1)], 0.0)
+    t1 = jnp.where((q1 >= 0)[..., None, None], p1r[pp, np.clip(q1, 0, b - 1)], 0.0)
+    return (t0 + t1).sum(axis=1)
+
+
+@partial(jax.jit, static_argnames=("b",))
+def experiment_gram(acc, head, tail, *, b: int):
+    """Exact Gram ``H H^T`` of one experiment (interleaved order) and its lag-0 product.
+
+    ``acc`` = stacked ``(P0, P1)`` over the whole record, ``head = w[0:b-1]``,
+    ``tail = w[N-b+1:N]`` (``(b-1, d)`` each).  Returns ``(G, L0)`` with ``G`` of shape
+    ``(b d, b d)`` and ``L0 = sum_{t<N} w[t] w[t]^T`` (``d x d``, whole record).
+    """
+    d = head.shape[1]
+    lag = _lagged_products(acc[0], acc[1], b, d)  # (b, d, d)
+    o_tail = jnp.einsum("ax,cy->acxy", tail, tail)  # (b-1, b-1, d, d)
+    o_head = jnp.einsum("ax,cy->acxy", head, head)
+    # G[0, k] = L_k - sum_{a=0}^{b-2-k} O_tail[a, a+k]
+    k = np.arange(b)[:, None]
+    a = np.arange(b - 1)[None, :]
+    aa = np.broadcast_to(a, (b, b - 1))
+    ok = (a + k) <= (b - 2)
+    corr = jnp.where(ok[..., None, None], o_tail[aa, np.clip(a + k, 0, b - 2)], 0.0).sum(axis=1)
+    g0 = lag - corr  # (b, d, d)
+    # block Toeplitz part
+    pq = np.arange(b)[None, :] - np.arange(b)[:, None]  # q - p
+    toep = jnp.where(
+        (pq >= 0)[..., None, None],
+        g0[np.abs(pq)],
+        jnp.swapaxes(g0[np.abs(pq)], -1, -2),
+    )
+    # diagonal cumulative sums of Delta = O_tail - O_head
+    delta = o_tail - o_head
+
+    def shift_add(_, x):
+        return jnp.zeros_like(x).at[1:, 1:].set(x[:-1, :-1] + delta)
+
+    cum = lax.fori_loop(0, b - 1, shift_add, jnp.zeros((b, b, d, d), head.dtype))
+    g = (toep + cum).transpose(0, 2, 1, 3).reshape(b * d, b * d)
+    return g, lag[0]
+
+
+@partial(jax.jit, static_argnames=("b", "cq"))
+def qr_segment(rfac, u_buf, y_buf, n_valid, col_scale, perm, *, b: int, cq: int):
+    """Fallback: update the upper-triangular ``R`` (``R^T R = H_s H_s^T``) with one segment.
+
+    ``H_s`` is the *scaled* block-Hankel matrix, rows permuted by ``perm`` (from the interleaved
+    order); it is built ``cq`` columns at a time, never whole.  ``n_valid`` columns of this
+    segment are real.
+    """
+    m = u_buf.shape[1]
+    l = y_buf.shape[1]
+    d = m + l
+    nch = (n_valid + cq - 1) // cq
+
+    def body(c, rf):
+        start = c * cq
+        wu = lax.dynamic_slice_in_dim(u_buf, start, cq + b - 1)
+        wy = lax.dynamic_slice_in_dim(y_buf, start, cq + b - 1)
+        w = jnp.concatenate([wu, wy], axis=1)
+        h = jnp.stack([w[k:k + cq] for k in range(b)], axis=1).reshape(cq, b * d)
+        h = (h * col_scale)[:, perm]
+        valid = (start + jnp.arange(cq)) < n_valid
+        h = jnp.where(valid[:, None], h, 0.0)
+        return jnp.linalg.qr(jnp.concatenate([rf, h], axis=0), mode="r")
+
+    return lax.fori_loop(0, nch, body, rfac)
+
+
+def _ls_tables(a_mat, c_mat, c2: int, q: int):
+    """Powers ``A^s`` (s <= c2), ``A^(c2 k)`` (k <= q) and the Toeplitz tables of ``C A^s``."""
+    n = a_mat.shape[0]
+
+    def pw(p_, _):
+        return p_ @ a_mat, p_
+
+    _, apow = lax.scan(pw, jnp.eye(n, dtype=a_mat.dtype), None, length=c2 + 1)
+    ac2 = apow[c2]
+
+    def pw2(p_, _):
+        return p_ @ ac2, p_
+
+    _, aq = lax.scan(pw2, jnp.eye(n, dtype=a_mat.dtype), None, length=q + 1)
+    cm = jnp.einsum("rn,snk->srk", c_mat, apow[:c2])  # C A^s, (c2, l, n)
+    lag = np.arange(c2 + 1)[:, None] - 1 - np.arange(c2)[None, :]
+    toep = jnp.where((lag >= 0)[..., None, None], cm[np.clip(lag, 0, c2 - 1)], 0.0)
+    lag2 = np.arange(q)[:, None] - 1 - np.arange(q)[None, :]
+    toep2 = jnp.where((lag2 >= 0)[..., None, None], aq[np.clip(lag2, 0, q)], 0.0)
+    return apow, aq, toep, toep2
+
+
+def _chunk_states(xc, uc, tables, m: int, l: int, c2: int, q: int):
+    """Regressor states of one chunk, closed form (no per-sample loop).
+
+    Returns ``xi`` of shape ``(c, l, m n + n)`` (row ``(k, r)`` = ``[R[k][:, r, :].ravel(),
+    O[k][r, :]]``, the state *before* sample ``k`` acts) and the carry after the chunk.
+    """
+    apow, aq, toep, toep2 = tables
+    n = apow.shape[1]
+    c = c2 * q
+    ml = m * l
+    xr, xo = xc[:ml], xc[ml:]
+    ub = uc.reshape(q, c2, m)
+    xloc = jnp.einsum("strb,kta->ksarb", toep, ub).reshape(q, c2 + 1, ml, n)
+    e = xloc[:, c2]
+    xs_r = jnp.einsum("xn,knj->kxj", xr, aq[:q]) + jnp.einsum("pxn,kpnj->kxj", e, toep2)
+    xs_o = jnp.einsum("rn,knj->krj", xo, aq[:q])
+    xf_r = jnp.einsum("kxn,snj->ksxj", xs_r, apow[:c2]) + xloc[:, :c2]
+    xf_o = jnp.einsum("krn,snj->ksrj", xs_o, apow[:c2])
+    phi_b = xf_r.reshape(c, m, l, n).transpose(0, 2, 1, 3).reshape(c, l, m * n)
+    xi = jnp.concatenate([phi_b, xf_o.reshape(c, l, n)], axis=2)
+    xr_new = xs_r[q - 1] @ apow[c2] + e[q - 1]
+    xo_new = xo @ aq[q]
+    return xi, jnp.concatenate([xr_new, xo_new], axis=0)
+
+
+def _carry_as_xi(xc, m: int, l: int):
+    """Carry ``(m l + l, n)`` -> regressor-state rows ``(l, m n + n)``."""
+    n = xc.shape[1]
+    xr = xc[: m * l].reshape(m, l, n).transpose(1, 0, 2).reshape(l, m * n)
+    return jnp.concatenate([xr, xc[m * l:]], axis=1)
+
+
+@partial(jax.jit, static_argnames=("c2", "q"))
+def ls_segment(x, acc, u_buf, y_buf, n_valid, a_mat, c_mat, *, c2: int, q: int):
+    """Accumulate the normal equations of the open-loop output in ``(vec B, vec D, x0)`` directly.
+
+    For ``x[k+1] = A x[k] + B u[k]``, ``y[k] = C x[k] + D u[k]``, ``x[0] = x0``::
+
+        y_r[k] = sum_{a,b} R[k][a, r, b] B[b, a] + sum_a D[r, a] u_a[k] + (C A^k x0)_r,
+        R[k+1] = R[k] A + u[k] (x) C,   O[k] = C A^k,
+
+    so the regressors are simulated responses.  The carry ``x`` stacks ``R`` (``m l`` rows,
+    input-major) over ``O`` (``l`` rows), ``(m l + l, n)``.  Within a chunk of ``q * c2``
+    samples the recursion is evaluated in closed form (Toeplitz products with ``C A^s`` and
+    powers ``A^s``), so there is no per-sample loop.  ``acc`` is the ``(p+1, p+1)`` matrix
+    ``[Phi, y]^T [Phi, y]`` with ``p = n m + l m + n``; parameters are ordered
+    ``B^T.ravel()`` (input-major), ``D.ravel()``, ``x0``.  Only rows ``< n_valid`` count.
+    This is the reference path (cost ``l p^2`` per sample); :func:`ls_lyap_segment` is faster.
+    """
+    m = u_buf.shape[1]
+    l = y_buf.shape[1]
+    n = a_mat.shape[0]
+    c = c2 * q
+    tables = _ls_tables(a_mat, c_mat, c2, q)
+    eye_l = jnp.eye(l, dtype=a_mat.dtype)
+    nch = (n_valid + c - 1) // c
+
+    def body(ci, carry):
+        xc, acc = carry
+        start = ci * c
+        uc = lax.dynamic_slice_in_dim(u_buf, start, c)
+        yc = lax.dynamic_slice_in_dim(y_buf, start, c)
+        xi, xc_new = _chunk_states(xc, uc, tables, m, l, c2, q)
+        phi_d = (eye_l[None, :, :, None] * uc[:, None, None, :]).reshape(c, l, l * m)
+        psi = jnp.concatenate(
+            [xi[:, :, : m * n], phi_d, xi[:, :, m * n:], yc[:, :, None]], axis=2
+        )
+        valid = (start + jnp.arange(c)) < n_valid
+        psi = jnp.where(valid[:, None, None], psi, 0.0).reshape(c * l, -1)
+        return xc_new, acc + psi.T @ psi
+
+    return lax.fori_loop(0, nch, body, (x, acc))
+
+
+@partial(jax.jit, static_argnames=("c2", "q"))
+def ls_lyap_segment(x, acc, x_end, u_buf, y_buf, n_valid, a_mat, c_mat, *, c2: int, q: int):
+    """Like :func:`ls_segment` but accumulates only ``T_r = sum_k xi_r[k] [u[k]; y_r[k]]^T``.
+
+    ``acc`` is ``(l, m n + n, m + 1)``; ``x_end`` (``(l, m n + n)``) receives the regressor
+    state at sample ``n_valid`` (the end of the record when this is the last segment).  The
+    regressor Gram ``sum_k xi xi^T`` then follows from a discrete Lyapunov equation
+    (:func:`ls_assemble`), so the cost is ``l (m n + n)(m + 1)`` per sample instead of
+    ``l p^2``.
+    """
+    m = u_buf.shape[1]
+    l = y_buf.shape[1]
+    c = c2 * q
+    tables = _ls_tables(a_mat, c_mat, c2, q)
+    nch = (n_valid + c - 1) // c
+
+    def body(ci, carry):
+        xc, acc, x_end = carry
+        start = ci * c
+        uc = lax.dynamic_slice_in_dim(u_buf, start, c)
+        yc = lax.dynamic_slice_in_dim(y_buf, start, c)
+        xi, xc_new = _chunk_states(xc, uc, tables, m, l, c2, q)
+        valid = (start + jnp.arange(c)) < n_valid
+        xi_m = jnp.where(valid[:, None, None], xi, 0.0)
+        uext = jnp.concatenate([jnp.broadcast_to(uc[:, None, :], (c, l, m)), yc[:, :, None]], 2)
+        acc = acc + jnp.einsum("crk,cra->rka", xi_m, uext)
+        idx = n_valid - start
+        inside = (idx >= 0) & (idx < c)
+        x_end = jnp.where(inside, xi[jnp.clip(idx, 0, c - 1)], x_end)
+        return xc_new, acc, x_end
+
+    xc, acc, x_end = lax.fori_loop(0, nch, body, (x, acc, x_end))
+    x_end = jnp.where(n_valid % c == 0, _carry_as_xi(xc, m, l), x_end)
+    return xc, acc, x_end
+
+
+@jax.jit
+def ls_assemble(acc, x_end, lag0, a_mat, c_mat):
+    """Normal matrix ``[Phi, y]^T [Phi, y]`` (as :func:`ls_segment`) from the Lyapunov sums.
+
+    With ``xi_r[k+1] = F xi_r[k] + G_r u[k]`` (``F = I_{m+1} (x) A^T``, ``G_r`` puts
+    ``C[r]^T`` in each input block), ``P_r = sum_{k<N} xi_r xi_r^T`` solves
+    ``P - F P F^T = xi_r[0] xi_r[0]^T - xi_r[N] xi_r[N]^T + F S_r G_r^T + G_r S_r^T F^T
+    + G_r R_uu G_r^T``, ``S_r = sum_k xi_r[k] u[k]^T``.  ``lag0 = sum_k w w^T`` (``w = [u; y]``,
+    the whole record).  Requires ``1 - lambda_i lambda_j`` away from zero (checked by caller).
+    """
+    n = a_mat.shape[0]
+    l, k1, m1 = acc.shape
+    m = m1 - 1
+    mn = m * n
+    p0 = mn + l * m
+    p = p0 + n
+    ruu = lag0[:m, :m]
+    ruy = lag0[:m, m:]
+    ryy = lag0[m:, m:]
+    kmat = jnp.eye(n * n) - jnp.kron(a_mat.T, a_mat.T)
+    at = a_mat.T
+    out = jnp.zeros((p + 1, p + 1))
+    qbs = []
+    for r in range(l):
+        s_r = acc[r, :, :m]  # (k1, m)
+        fs = jnp.einsum("ij,ajk->aik", at, s_r.reshape(m + 1, n, m)).reshape(k1, m)
+        cr = c_mat[r]
+        fsg = jnp.concatenate([jnp.einsum("xa,j->xaj", fs, cr).reshape(k1, mn),
+                               jnp.zeros((k1, n))], axis=1)
+        grg = jnp.zeros((k1, k1)).at[:mn, :mn].set(
+            jnp.einsum("ab,i,j->aibj", ruu, cr, cr).reshape(mn, mn))
+        xi0 = jnp.zeros(k1).at[mn:].set(cr)
+        xin = x_end[r]
+        qm = jnp.outer(xi0, xi0) - jnp.outer(xin, xin) + fsg + fsg.T + grg
+        qbs.append(qm)
+        # cross terms with the D block of output r
+        cols = slice(mn + r * m, mn + (r + 1) * m)
+        out = out.at[:mn, cols].set(s_r[:mn]).at[cols, p0:p].set(s_r[mn:].T)
+        out = out.at[cols, cols].set(ruu)
+        out = out.at[cols, p].set(ruy[:, r])
+    # one linear solve (one LAPACK call) for all outputs: P_r - A^T P_r A = Q_r, summed over r
+    qsum = sum(qbs)
+    qb = qsum.reshape(m + 1, n, m + 1, n).transpose(0, 2, 1, 3).reshape(-1, n * n)
+    pb = jnp.linalg.solve(kmat, qb.T).T
+    pr_sum = pb.reshape(m + 1, m + 1, n, n).transpose(0, 2, 1, 3).reshape(k1, k1)
+    out = out.at[:mn, :mn].set(pr_sum[:mn, :mn])
+    out = out.at[:mn, p0:p].set(pr_sum[:mn, mn:])
+    out = out.at[p0:p, p0:p].set(pr_sum[mn:, mn:])
+    hy = acc[:, :, m].sum(axis=0)
+    out = out.at[:mn, p].set(hy[:mn]).at[p0:p, p].set(hy[mn:])
+    out = out.at[p, p].set(jnp.trace(ryy))
+    upper = jnp.triu(out)
+    return upper + jnp.triu(out, 1).T

@@ -1,0 +1,753 @@
+"""Jitted LTI subspace identification (N4SID / PO-MOESP) from the Gram of the block-Hankel data.
+
+Identifies ``x[k+1] = A x[k] + B u[k] + w[k]``, ``y[k] = C x[k] + D u[k] + v[k]`` from one or
+several input/output records (pipeline step 4 of ``DESIGN.md``).  Units: ``A`` is
+dimensionless (per sample), ``B`` is state units per input unit, ``C`` output units per state
+unit, ``D`` output units per input unit; the state basis is whatever the SVD gives (bring it to
+the toolkit's standard form with ``lpvjax.standard_form``).
+
+Algorithm
+---------
+1. Every channel is divided by its RMS over all experiments (no mean removal: the model has no
+   offset).  The Gram ``H H^T`` of the stacked block-Hankel matrix
+   ``H = [U_{0|2i-1}; Y_{0|2i-1}]`` (``2i`` block rows, ``i = block_rows``) is accumulated from
+   lagged products of the data (see :mod:`lpvjax._gram`), never forming ``H``; the Grams of
+   several experiments are added (like SLICOT IB01AD with sequential data batches).
+2. ``L`` = Cholesky factor of ``H H^T / j`` (``j`` = total number of Hankel columns), rows
+   ordered ``[U_f; U_p; Y_p; Y_f]``; this is the ``L`` of the LQ factorisation ``H / sqrt(j) =
+   L Q``.  If the Cholesky factorisation fails (Gram not numerically positive definite, e.g.
+   noise-free data), ``L`` comes from a chunked QR of the Hankel matrix instead (built chunk by
+   chunk, never whole) and a :class:`SubspaceWarning` says so.
+3. ``O = L32`` (projected onto the row space of ``L22`` when that is rank deficient) equals the
+   weighted oblique projection ``O_i Pi_{U_f^perp}`` of Van Overschee & De Moor (1996); its
+   singular values choose the order (on the host) and ``Gamma_i = U_1 S_1^(1/2)`` is the
+   extended observability matrix.
+4. ``A, C``: ``method="moesp"`` (PO-MOESP, Verhaegen 1994): shift invariance of ``Gamma_i``.
+   ``method="n4sid"`` (robust combined algorithm of Van Overschee & De Moor 1996, Fig. 4.8,
+   step 4): least squares ``[Gamma_{i-1}^+ Z_{i+1}; Y_{i|i}] = [A; C] Gamma_i^+ Z_i + K U_f``.
+   With this weighting (``W_2 = Pi_{U_f^perp}``) the two give the same ``A`` and ``C`` up to
+   rounding (measured ~1e-15 on random MIMO data; SLICOT IB01BD with METH='N' and 'M' agree in
+   the same way), so the choice documents the algorithm rather than changing the model.
+5. ``B, D`` and one ``x0`` per experiment for *both* methods: linear least squares on the open-
+   loop simulation regressors (the output is linear in ``(vec B, vec D, x0)`` once ``A, C`` are
+   fixed), accumulated as normal equations in chunks; this makes the model good in open-loop
+   simulation.  (This replaces VODM's step 5 and SLICOT IB01BD's ``B, D`` step.)
+
+All sizes (block rows, channel counts, order, chunk lengths) are static under ``jit``; data are
+fed in fixed-size segments, so kernels compile once per shape and not once per record length.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from functools import partial
+from typing import Literal, Sequence, Union
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jaxtyping import Array, Float
+
+from . import _gram
+from ._lapack_threads import single_thread_lapack
+from .errors import LpvjaxError
+from . import _x64 as _x64  # noqa: F401
+
+__all__ = [
+    "SubspaceError",
+    "SubspaceWarning",
+    "SubspaceResult",
+    "identify",
+    "choose_order",
+    "block_hankel_gram",
+]
+
+ArrayLike2D = Union[np.ndarray, jax.Array]
+Data = Union[ArrayLike2D, Sequence[ArrayLike2D]]
+
+#: Largest accepted condition number of the (scaled) input part of the Gram matrix.
+PE_COND_LIMIT = 1e12
+#: Relative singular-value cutoff for the row space of ``L22`` (QR fallback path).
+_RCOND_WP = 1e-10
+
+
+class SubspaceError(LpvjaxError):
+    """Bad input to, or numerical failure of, subspace identification (message says the fix)."""
+
+
+class SubspaceWarning(UserWarning):
+    """Subspace identification went on, but on a fallback path or with a suspicious result."""
+
+
+class SubspaceResult(eqx.Module):
+    """Identified LTI model ``x[k+1] = A x[k] + B u[k]``, ``y[k] = C x[k] + D u[k]``.
+
+    ``x0[e]`` is the initial state of experiment ``e`` (in the basis of ``A, B, C``).
+    ``singular_values`` are those of the weighted projection (``block_rows * l`` of them, in
+    scaled units, descending) used to choose ``order``.
+    """
+
+    A: Float[Array, "n n"]
+    B: Float[Array, "n m"]
+    C: Float[Array, "l n"]
+    D: Float[Array, "l m"]
+    x0: Float[Array, "n_exp n"]
+    singular_values: Float[Array, " sv"]
+    order: int = eqx.field(static=True)
+    block_rows: int = eqx.field(static=True)
+    method: str = eqx.field(static=True)
+
+
+# --------------------------------------------------------------------------------------------
+# orderings
+# --------------------------------------------------------------------------------------------
+
+
+def _perm_core(i: int, m: int, l: int) -> np.ndarray:
+    """Interleaved index ``p*d + a`` -> rows ``[U_f; U_p; Y_p; Y_f]``."""
+    d = m + l
+    uf = [p * d + a for p in range(i, 2 * i) for a in range(m)]
+    up = [p * d + a for p in range(i) for a in range(m)]
+    yp = [p * d + m + r for p in range(i) for r in range(l)]
+    yf = [p * d + m + r for p in range(i, 2 * i) for r in range(l)]
+    return np.array(uf + up + yp + yf, dtype=np.int64)
+
+
+def _perm_slicot(b: int, m: int, l: int) -> np.ndarray:
+    """Interleaved index -> rows ``[u_0..u_{b-1}; y_0..y_{b-1}]`` (SLICOT / VODM order)."""
+    d = m + l
+    return np.array(
+        [p * d + a for p in range(b) for a in range(m)]
+        + [p * d + m + r for p in range(b) for r in range(l)],
+        dtype=np.int64,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# jitted stages
+# --------------------------------------------------------------------------------------------
+
+
+@partial(jax.jit, static_argnames=("b", "m", "l"))
+def _factor(g, sumsq, n_total, j_total, *, b: int, m: int, l: int):
+    """Scale the summed Gram by channel RMS, divide by ``j``, reorder, factor.
+
+    Returns ``(gp, lfac, pe, rms)``: the scaled Gram in ``[U_f; U_p; Y_p; Y_f]`` order, its
+    Cholesky factor (NaN if not positive definite), ``pe = (lambda_max, min pivot)`` of the
+    input part ``G_UU`` (power iteration; smallest Cholesky pivot ``L_kk^2`` of the leading
+    ``G_UU`` block, an upper bound of ``lambda_min``) and the channel RMS values (data units).
+
+    Only one LAPACK call per jitted program: jaxlib's CPU LAPACK is OpenBLAS, and two
+    independent LAPACK calls that XLA runs concurrently contend badly for OpenBLAS threads.
+    """
+    i = b // 2
+    rms = jnp.sqrt(sumsq / n_total)
+    safe = jnp.where(rms > 0, rms, 1.0)
+    sc = jnp.tile(safe, b)
+    gs = g / jnp.outer(sc, sc) / j_total
+    perm = _perm_core(i, m, l)
+    gp = gs[perm][:, perm]
+    gp = 0.5 * (gp + gp.T)
+    mu = 2 * m * i
+    guu = gp[:mu, :mu]
+
+    def power(_, v):
+        w = guu @ v
+        return w / jnp.linalg.norm(w)
+
+    v = lax.fori_loop(0, 30, power, jnp.ones(mu) / math.sqrt(mu))
+    lam_max = v @ (guu @ v)
+    lfac = jnp.linalg.cholesky(gp)
+    min_pivot = jnp.min(jnp.diagonal(lfac)[:mu] ** 2)
+    return gp, lfac, jnp.stack([lam_max, min_pivot]), rms
+
+
+@partial(jax.jit, static_argnames=("i", "m", "l", "project"))
+def _project_svd(lfac, *, i: int, m: int, l: int, project: bool):
+    """Singular values and left singular vectors of ``O = L32`` (``O_i Pi_{U_f^perp}``)."""
+    w0, w1 = m * i, (2 * m + l) * i
+    l32 = lfac[w1:, w0:w1]
+    if project:
+        l22 = lfac[w0:w1, w0:w1]
+        _, s22, vt22 = jnp.linalg.svd(l22)
+        keep = s22 > _RCOND_WP * s22[0]
+        vk = jnp.where(keep[:, None], vt22, 0.0)
+        l32 = (l32 @ vk.T) @ vk
+    u, s, _ = jnp.linalg.svd(l32, full_matrices=False)
+    return s, u
+
+
+@partial(jax.jit, static_argnames=("n", "i", "m", "l", "method"))
+def _ac(lfac, u, s, *, n: int, i: int, m: int, l: int, method: str):
+    """``A`` and ``C`` (scaled output units) from the observability matrix / the R factor."""
+    gam = u[:, :n] * jnp.sqrt(s[:n])
+    if method == "moesp":
+        a = jnp.linalg.lstsq(gam[:-l], gam[l:])[0]
+        c = gam[:l]
+        return a, c
+    mi = m * i
+    yf = (2 * m + l) * i
+    kk = yf + l
+    gam_inv = (u[:, :n] / jnp.sqrt(s[:n])).T  # exact pseudo-inverse (orthonormal U_1)
+    gamm_inv = jnp.linalg.pinv(gam[:-l])
+    z_i = lfac[yf:, :kk].at[:, yf:].set(0.0)  # Y_f / [W_p; U_f]
+    rhs = jnp.concatenate([gam_inv @ z_i, lfac[:mi, :kk]], axis=0)  # [X_i; U_f]
+    # serialise the two LAPACK calls (see _factor)
+    gamm_inv, rhs = lax.optimization_barrier((gamm_inv, rhs))
+    lhs = jnp.concatenate([gamm_inv @ lfac[yf + l:, :kk], lfac[yf:yf + l, :kk]], axis=0)
+    sol = jnp.linalg.lstsq(rhs.T, lhs.T)[0].T
+    return sol[:n, :n], sol[n:, :n]
+
+
+# --------------------------------------------------------------------------------------------
+# host-side helpers: validation
+# --------------------------------------------------------------------------------------------
+
+
+def _as_2d(x, what: str) -> np.ndarray:
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise SubspaceError(f"{what} could not be converted to a float64 array: {exc}") from None
+    if a.ndim == 1:
+        a = a[:, None]
+    if a.ndim != 2:
+        raise SubspaceError(
+            f"{what} must be 2-D (samples, channels) or 1-D (samples,); got shape {a.shape}"
+        )
+    return np.ascontiguousarray(a)
+
+
+def _as_experiments(inputs: Data, outputs: Data) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    seq_in = isinstance(inputs, (list, tuple))
+    seq_out = isinstance(outputs, (list, tuple))
+    if seq_in != seq_out:
+        raise SubspaceError(
+            "inputs and outputs must both be arrays (one experiment) or both be lists of arrays "
+            f"(one per experiment); got {type(inputs).__name__} and {type(outputs).__name__}"
+        )
+    if not seq_in:
+        inputs, outputs = [inputs], [outputs]
+    if len(inputs) != len(outputs):
+        raise SubspaceError(
+            f"got {len(inputs)} input arrays but {len(outputs)} output arrays: pass one "
+            "inputs array and one outputs array per experiment"
+        )
+    if len(inputs) == 0:
+        raise SubspaceError("no experiments given: inputs and outputs are empty lists")
+    us, ys = [], []
+    for e, (u, y) in enumerate(zip(inputs, outputs)):
+        tag = f"[{e}]" if seq_in else ""
+        u = _as_2d(u, f"inputs{tag}")
+        y = _as_2d(y, f"outputs{tag}")
+        if u.shape[0] != y.shape[0]:
+            raise SubspaceError(
+                f"inputs{tag} has {u.shape[0]} samples but outputs{tag} has {y.shape[0]}: "
+                "inputs and outputs of an experiment must have the same length (rows = samples;"
+                " transpose if you passed (channels, samples))"
+            )
+        if u.shape[1] == 0:
+            raise SubspaceError(f"inputs{tag} has no columns: at least one input is needed")
+        if y.shape[1] == 0:
+            raise SubspaceError(f"outputs{tag} has no columns: at least one output is needed")
+        if us and u.shape[1] != us[0].shape[1]:
+            raise SubspaceError(
+                f"inputs{tag} has {u.shape[1]} columns but inputs[0] has {us[0].shape[1]}: all "
+                "experiments must have the same input channels"
+            )
+        if ys and y.shape[1] != ys[0].shape[1]:
+            raise SubspaceError(
+                f"outputs{tag} has {y.shape[1]} columns but outputs[0] has {ys[0].shape[1]}: all "
+                "experiments must have the same output channels"
+            )
+        us.append(u)
+        ys.append(y)
+    return us, ys
+
+
+def _check_block_rows(block_rows) -> int:
+    if isinstance(block_rows, bool) or not isinstance(block_rows, (int, np.integer)):
+        raise SubspaceError(f"block_rows must be an integer >= 2, got {block_rows!r}")
+    if block_rows < 2:
+        raise SubspaceError(
+            f"block_rows={block_rows} is too small: block_rows must be >= 2 (and larger than the "
+            "expected order for one output); 10 is a good start"
+        )
+    return int(block_rows)
+
+
+def _check_method(method) -> str:
+    mth = str(method).lower()
+    if mth not in ("n4sid", "moesp"):
+        raise SubspaceError(f"method={method!r} is not known: use method='n4sid' or 'moesp'")
+    return mth
+
+
+def _max_order(i: int, l: int) -> int:
+    return (i - 1) * l
+
+
+def _check_order(order, i: int, l: int) -> int:
+    if isinstance(order, bool) or not isinstance(order, (int, np.integer)):
+        raise SubspaceError(f"order must be a positive integer or None, got {order!r}")
+    if order < 1:
+        raise SubspaceError(f"order={order} is invalid: order must be >= 1 (or None to choose)")
+    nmax = _max_order(i, l)
+    if order > nmax:
+        need = -(-order // l) + 1
+        raise SubspaceError(
+            f"order={order} is too large for block_rows={i} with l={l} output(s): shift "
+            f"invariance needs order <= (block_rows - 1) * l = {nmax}; increase block_rows to at "
+            f"least {need} or lower order"
+        )
+    return int(order)
+
+
+def _columns(lengths: Sequence[int], i: int) -> int:
+    return sum(max(n_e - 2 * i + 1, 0) for n_e in lengths)
+
+
+def _check_samples(us: list[np.ndarray], i: int, m: int, l: int) -> None:
+    lengths = [u.shape[0] for u in us]
+    rows = 2 * i * (m + l)
+    multi = len(us) > 1
+    for e, n_e in enumerate(lengths):
+        if n_e < 2 * i:
+            tag = f"experiment {e} has" if multi else "the data have"
+            raise SubspaceError(
+                f"{tag} only {n_e} samples, fewer than 2 * block_rows = {2 * i}: use fewer "
+                "block rows or drop/merge that experiment"
+            )
+    cols = _columns(lengths, i)
+    if cols < rows:
+        best = None
+        for ii in range(i - 1, 1, -1):
+            if _columns(lengths, ii) >= 2 * ii * (m + l) and all(n >= 2 * ii for n in lengths):
+                best = ii
+                break
+        nmin = 2 * i * (m + l + 1) - 1
+        hint = (
+            f"use block_rows <= {best}" if best is not None else "no block_rows >= 2 fits either"
+        )
+        raise SubspaceError(
+            f"too few samples for block_rows={i} with m={m} inputs and l={l} outputs: the "
+            f"block-Hankel matrix has 2 * block_rows * (m + l) = {rows} rows and needs at least "
+            f"as many columns, i.e. N >= 2 * block_rows * (m + l + 1) - 1 = {nmin} samples for "
+            f"one experiment (got {sum(lengths)} samples giving {cols} columns over "
+            f"{len(us)} experiment(s)); {hint}, or supply more data"
+        )
+
+
+def _locate_nonfinite(us, ys, seq: bool) -> str | None:
+    for e, (u, y) in enumerate(zip(us, ys)):
+        for name, a in (("inputs", u), ("outputs", y)):
+            bad = ~np.isfinite(a)
+            if bad.any():
+                row = int(np.nonzero(bad.any(axis=1))[0][0])
+                col = int(np.nonzero(bad[row])[0][0])
+                where = f"{name}[{e}] (experiment {e})" if seq else name
+                return (
+                    f"{where} column {col} has a non-finite value ({a[row, col]}) at sample "
+                    f"{row} (first occurrence; {int(bad.sum())} non-finite values in total): "
+                    "remove or interpolate the bad samples, or split the record into separate "
+                    "experiments at the gap"
+                )
+    return None
+
+
+def _collinear_message(gp: np.ndarray, eig: np.ndarray, i: int, m: int) -> str:
+    guu = gp[: 2 * m * i, : 2 * m * i]
+    w, v = np.linalg.eigh(guu)
+    vmin = v[:, 0]
+    # rows [U_f; U_p]: index = blockrow * m + channel
+    weight = (vmin.reshape(2 * i, m) ** 2).sum(axis=0)
+    order = np.argsort(weight)[::-1]
+    picked, tot = [], 0.0
+    for a in order:
+        picked.append(int(a))
+        tot += weight[a]
+        if tot > 0.9:
+            break
+    lam_max = float(max(eig[-1], 0.0))
+    lam_min = float(eig[0])
+    cond = lam_max / lam_min if lam_min > 0 else math.inf
+    chans = ", ".join(f"{a} (weight {weight[a]:.2f})" for a in sorted(picked))
+    return (
+        f"the inputs are not persistently exciting of order 2 * block_rows = {2 * i}: the input "
+        f"part of the scaled Gram matrix has condition number {cond:.3g} (limit "
+        f"{PE_COND_LIMIT:.0e}); its near-null direction involves input column(s) {chans}, which "
+        "look collinear (or constant / too smooth over 2 * block_rows samples). Remove or "
+        "combine those columns, add excitation to the experiment, or lower block_rows"
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# host-side helpers: stages
+# --------------------------------------------------------------------------------------------
+
+
+def _experiment_gram_host(u: np.ndarray, y: np.ndarray, b: int):
+    """Raw Gram (interleaved order) and channel sums of squares of one experiment (jax arrays)."""
+    n_e, m = u.shape
+    l = y.shape[1]
+    r = b * (m + l)
+    nbk, cs = _gram.gram_plan(n_e, b)
+
+    def step(acc, bufs, nv):
+        n_blocks = -(-nv // b)  # ceil(nv / b) blocks hold data
+        return _gram.lag_segment(acc, *bufs, -(-n_blocks // cs), b=b, cs=cs)
+
+    acc = _gram.stream(step, jnp.zeros((2, r, r)), [u, y], nbk * b, b, n_e)
+    head = np.concatenate([u[: b - 1], y[: b - 1]], axis=1)
+    tail = np.concatenate([u[n_e - b + 1:], y[n_e - b + 1:]], axis=1)
+    return _gram.experiment_gram(acc, head, tail, b=b)
+
+
+def _plan(n: int, seg_max: int, chunk_max: int) -> tuple[int, int]:
+    chunk_max = max(1, chunk_max)
+    seg_max = max(chunk_max, seg_max // chunk_max * chunk_max)
+    seg = seg_max if n >= seg_max else min(_gram._next_pow2(n), seg_max)
+    chunk = min(chunk_max, seg)
+    seg = -(-seg // chunk) * chunk
+    return seg, chunk
+
+
+def _qr_lfactor(us, ys, i: int, rms: np.ndarray, j_total: int) -> jax.Array:
+    """Fallback ``L`` (rows ``[U_f; U_p; Y_p; Y_f]``) from a chunked QR of the scaled Hankel."""
+    m, l = us[0].shape[1], ys[0].shape[1]
+    b = 2 * i
+    r = b * (m + l)
+    safe = np.where(rms > 0, rms, 1.0)
+    col_scale = jnp.asarray(np.tile(1.0 / safe, b))
+    perm = jnp.asarray(_perm_core(i, m, l))
+    rfac = jnp.zeros((r, r))
+    for u, y in zip(us, ys):
+        j_e = u.shape[0] - b + 1
+        seg, cq = _plan(j_e, _gram.SEG_SAMPLES, _gram.QR_CHUNK)
+        rfac = _gram.stream(
+            lambda rf, bufs, nv: _gram.qr_segment(rf, *bufs, nv, col_scale, perm, b=b, cq=cq),
+            rfac, [u, y], seg, b, j_e)
+    rf = np.asarray(rfac)
+    sgn = np.sign(np.diag(rf))
+    sgn[sgn == 0] = 1.0
+    return jnp.asarray((rf * sgn[:, None]).T / math.sqrt(j_total))
+
+
+#: The Lyapunov shortcut for the regressor Gram loses ~eps / min|1 - lambda_i lambda_j| relative
+#: accuracy (measured: 3e-14 at lambda = 0.9999); below this margin the direct path is used.
+_LYAP_MARGIN = 1e-4
+
+
+def _ls_normal(u, y, lag0, aj, cj, lyap: bool) -> np.ndarray:
+    """``[Phi, y]^T [Phi, y]`` of one experiment (parameters ``B^T.ravel(), D.ravel(), x0``)."""
+    n_e, m = u.shape
+    l = y.shape[1]
+    n = aj.shape[0]
+    p = n * m + l * m + n
+    seg, chunk = _plan(n_e, _gram.SEG_SAMPLES, _gram.LS_SUB * _gram.LS_SUBS)
+    c2 = min(_gram.LS_SUB, chunk)
+    q = chunk // c2
+    x = jnp.concatenate([jnp.zeros((m * l, n)), cj], axis=0)
+    if lyap:
+        carry = (x, jnp.zeros((l, m * n + n, m + 1)), jnp.zeros((l, m * n + n)))
+        carry = _gram.stream(
+            lambda cr, bufs, nv: _gram.ls_lyap_segment(*cr, *bufs, nv, aj, cj, c2=c2, q=q),
+            carry, [u, y], seg, 0, n_e)
+        return np.asarray(_gram.ls_assemble(carry[1], carry[2], lag0, aj, cj))
+    carry = _gram.stream(
+        lambda cr, bufs, nv: _gram.ls_segment(*cr, *bufs, nv, aj, cj, c2=c2, q=q),
+        (x, jnp.zeros((p + 1, p + 1))), [u, y], seg, 0, n_e)
+    return np.asarray(carry[1])
+
+
+def _fit_bdx0(us, ys, lag0s, a: np.ndarray, c: np.ndarray, lyap: bool | None = None):
+    """``B``, ``D`` and per-experiment ``x0`` by least squares on simulated regressors.
+
+    The normal equations of all experiments share ``(B, D)``; each experiment's ``x0`` is
+    eliminated by its Schur complement (Jacobi-scaled), so the cost does not grow with the
+    square of the number of experiments.
+    """
+    n = a.shape[0]
+    m, l = us[0].shape[1], ys[0].shape[1]
+    p0 = n * m + l * m
+    p = p0 + n
+    if lyap is None:
+        lam = np.linalg.eigvals(a)
+        lyap = bool(np.min(np.abs(1.0 - np.outer(lam, lam))) > _LYAP_MARGIN)
+    aj, cj = jnp.asarray(a), jnp.asarray(c)
+    accs = [_ls_normal(u, y, jnp.asarray(l0), aj, cj, lyap) for u, y, l0 in zip(us, ys, lag0s)]
+    if not all(np.isfinite(acc).all() for acc in accs):
+        raise SubspaceError(
+            "non-finite values appeared while simulating the regressors for B, D and x0: the "
+            "identified A is probably unstable or the data overflow; try another order or "
+            "block_rows, or check the data scaling"
+        )
+    gtt = sum(acc[:p0, :p0] for acc in accs)
+    dt = np.sqrt(np.abs(np.diag(gtt)))
+    dt[dt == 0] = 1.0
+    s_mat = gtt / np.outer(dt, dt)
+    rhs = np.zeros(p0)
+    pieces = []
+    for acc in accs:
+        gtx = acc[:p0, p0:p]
+        gxx = acc[p0:p, p0:p]
+        ht = acc[:p0, p]
+        hx = acc[p0:p, p]
+        dx = np.sqrt(np.abs(np.diag(gxx)))
+        dx[dx == 0] = 1.0
+        gxx_pinv = np.linalg.pinv(gxx / np.outer(dx, dx), rcond=1e-13, hermitian=True)
+        gtx_s = gtx / np.outer(dt, dx)
+        s_mat -= gtx_s @ gxx_pinv @ gtx_s.T
+        rhs += ht / dt - gtx_s @ (gxx_pinv @ (hx / dx))
+        pieces.append((gtx_s, gxx_pinv, hx / dx, dx))
+    theta_s = np.linalg.lstsq(s_mat, rhs, rcond=None)[0]
+    theta = theta_s / dt
+    x0 = np.stack([(gp @ (hx_s - gtx_s.T @ theta_s)) / dx for gtx_s, gp, hx_s, dx in pieces])
+    b_mat = theta[: n * m].reshape(m, n).T
+    d_mat = theta[n * m: p0].reshape(l, m)
+    return b_mat, d_mat, x0
+
+
+# --------------------------------------------------------------------------------------------
+# public API
+# --------------------------------------------------------------------------------------------
+
+
+def choose_order(
+    singular_values,
+    rule: Literal["gap", "threshold"] = "gap",
+    threshold: float = 1e-3,
+    max_order: int | None = None,
+) -> int:
+    """Model order from the singular values of the subspace projection (host-side, numpy).
+
+    ``rule="gap"``: the ``n <= max_order`` with the largest drop ``log(s[n-1] / s[n])``.
+    ``rule="threshold"``: the number of normalised values ``s / s[0]`` above ``threshold``
+    (clipped to ``[1, max_order]``).  ``max_order`` defaults to ``len(s) - 1``.
+    """
+    s = np.asarray(singular_values, dtype=np.float64).ravel()
+    if s.size < 2:
+        raise SubspaceError(
+            f"need at least 2 singular values to choose an order, got {s.size}; increase "
+            "block_rows"
+        )
+    if not np.isfinite(s).all() or (s < 0).any():
+        raise SubspaceError("singular values must be finite and non-negative")
+    if s[0] <= 0:
+        raise SubspaceError(
+            "all singular values are zero: the outputs carry no signal explained by the inputs "
+            "(check that outputs are not constant / identically zero)"
+        )
+    kmax = s.size - 1 if max_order is None else min(int(max_order), s.size - 1)
+    if kmax < 1:
+        raise SubspaceError(f"max_order={max_order} is invalid: it must be >= 1")
+    if rule == "gap":
+        ls = np.log(np.maximum(s[: kmax + 1], s[0] * 1e-300))
+        gaps = ls[:-1] - ls[1:]
+        return int(np.argmax(gaps)) + 1
+    if rule == "threshold":
+        if not (threshold > 0):
+            raise SubspaceError(f"threshold={threshold} is invalid: it must be > 0 (e.g. 1e-3)")
+        k = int(np.sum(s / s[0] > threshold))
+        return int(min(max(k, 1), kmax))
+    raise SubspaceError(f"order_rule/rule={rule!r} is not known: use 'gap' or 'threshold'")
+
+
+def block_hankel_gram(inputs: Data, outputs: Data, block_rows: int) -> np.ndarray:
+    """``H H^T`` (raw data units, not scaled, not divided by ``j``), summed over experiments.
+
+    ``H = [U_{0|2i-1}; Y_{0|2i-1}]`` with ``i = block_rows`` and ``j_e = N_e - 2i + 1`` columns
+    per experiment; rows ordered ``u[t], u[t+1], ..., u[t+2i-1], y[t], ..., y[t+2i-1]``
+    (SLICOT / Van Overschee--De Moor order).  Computed without forming ``H``.
+    """
+    us, ys = _as_experiments(inputs, outputs)
+    i = _check_block_rows(block_rows)
+    b = 2 * i
+    m, l = us[0].shape[1], ys[0].shape[1]
+    for e, u in enumerate(us):
+        if u.shape[0] < b:
+            raise SubspaceError(
+                f"experiment {e} has {u.shape[0]} samples, fewer than 2 * block_rows = {b}"
+            )
+    with single_thread_lapack():
+        g = sum(_experiment_gram_host(u, y, b)[0] for u, y in zip(us, ys))
+    perm = _perm_slicot(b, m, l)
+    return np.asarray(g)[np.ix_(perm, perm)]
+
+
+def identify(
+    inputs: Data,
+    outputs: Data,
+    order: int | None = None,
+    block_rows: int = 10,
+    method: Literal["n4sid", "moesp"] = "n4sid",
+    order_rule: Literal["gap", "threshold"] = "gap",
+    threshold: float = 1e-3,
+    max_order: int | None = None,
+) -> SubspaceResult:
+    """Identify ``x[k+1] = A x[k] + B u[k]``, ``y[k] = C x[k] + D u[k]`` by subspace methods.
+
+    Parameters
+    ----------
+    inputs, outputs
+        ``(N, m)`` and ``(N, l)`` arrays (numpy or jax; 1-D means one channel), or lists of such
+        arrays, one pair per experiment (lengths may differ); experiments are identified
+        together (their Gram matrices are added) and each gets its own initial state.
+    order
+        Model order ``n``; ``None`` chooses it from the singular values with ``order_rule``.
+    block_rows
+        ``i``: the block-Hankel matrix has ``2 i`` block rows; needs ``order <= (i-1) l``.
+    method
+        ``"n4sid"`` (robust combined algorithm of Van Overschee & De Moor) or ``"moesp"``
+        (PO-MOESP); see the module docstring.
+    order_rule, threshold, max_order
+        Passed to :func:`choose_order` when ``order is None`` (``max_order`` defaults to
+        ``(block_rows - 1) * l``).
+
+    Returns
+    -------
+    SubspaceResult
+        ``A, B, C, D`` in data units, ``x0`` of shape ``(n_experiments, n)``, the singular
+        values, the order, ``block_rows`` and ``method``.
+
+    Raises
+    ------
+    SubspaceError
+        (a ``ValueError``) with the reason and the fix: bad shapes, too few samples, bad order,
+        non-finite data (experiment, column, sample), inputs not persistently exciting, or
+        a numerical failure inside the core.
+    """
+    with single_thread_lapack():
+        return _identify(inputs, outputs, order, block_rows, method, order_rule, threshold,
+                         max_order)
+
+
+def _identify(inputs, outputs, order, block_rows, method, order_rule, threshold, max_order):
+    us, ys = _as_experiments(inputs, outputs)
+    seq = isinstance(inputs, (list, tuple))
+    i = _check_block_rows(block_rows)
+    mth = _check_method(method)
+    if order_rule not in ("gap", "threshold"):
+        raise SubspaceError(f"order_rule={order_rule!r} is not known: use 'gap' or 'threshold'")
+    m, l = us[0].shape[1], ys[0].shape[1]
+    if order is not None:
+        order = _check_order(order, i, l)
+    if max_order is not None:
+        if isinstance(max_order, bool) or not isinstance(max_order, (int, np.integer)):
+            raise SubspaceError(f"max_order must be a positive integer, got {max_order!r}")
+        if max_order < 1:
+            raise SubspaceError(f"max_order={max_order} is invalid: it must be >= 1")
+    _check_samples(us, i, m, l)
+    b = 2 * i
+    lengths = [u.shape[0] for u in us]
+    n_total = sum(lengths)
+    j_total = _columns(lengths, i)
+
+    # ---- stage 1: Gram, factor, projection, SVD (jitted per shape) ----------------------------
+    grams = [_experiment_gram_host(u, y, b) for u, y in zip(us, ys)]
+    lag0s = [np.asarray(l0) for _, l0 in grams]
+    sumsqs = [np.diag(l0).copy() for l0 in lag0s]
+    if not all(np.isfinite(s).all() for s in sumsqs):
+        msg = _locate_nonfinite(us, ys, seq)
+        if msg is None:
+            big = max(float(np.max(np.abs(np.concatenate([u, y], 1)))) for u, y in zip(us, ys))
+            msg = (
+                f"the sums of squares of the data overflowed (largest |value| = {big:.3g}): "
+                "rescale the data (e.g. to SI units of order 1)"
+            )
+        raise SubspaceError(msg)
+    g_sum = sum(g for g, _ in grams)
+    sumsq = sum(sumsqs)
+    gp, lfac, pe, rms = _factor(g_sum, jnp.asarray(sumsq), n_total, j_total, b=b, m=m, l=l)
+    rms_np = np.asarray(rms)
+    zero = np.nonzero(rms_np == 0)[0]
+    if zero.size:
+        a = int(zero[0])
+        name = f"input column {a}" if a < m else f"output column {a - m}"
+        raise SubspaceError(
+            f"{name} is identically zero in every experiment: remove it (an all-zero "
+            + ("input cannot be identified" if a < m else "output carries no information")
+            + ")"
+        )
+    gp_np = np.asarray(gp)
+    if not np.isfinite(gp_np).all():
+        raise SubspaceError(
+            "non-finite values in the scaled Gram matrix although the data are finite: the "
+            "data probably span too many orders of magnitude; rescale the channels"
+        )
+    lam_max, min_pivot = (float(v) for v in np.asarray(pe))
+    if not (min_pivot > lam_max / PE_COND_LIMIT):  # cheap test; confirm with eigenvalues
+        eig = np.linalg.eigvalsh(gp_np[: 2 * m * i, : 2 * m * i])
+        if not (eig[0] > eig[-1] / PE_COND_LIMIT):
+            raise SubspaceError(_collinear_message(gp_np, eig, i, m))
+    l_np = np.asarray(lfac)
+    project = False
+    if not np.isfinite(l_np).all():
+        warnings.warn(
+            "Cholesky factorisation of the Gram matrix failed (not numerically positive "
+            "definite, e.g. noise-free or exactly dependent outputs); falling back to a chunked "
+            "QR of the block-Hankel matrix (slower, built chunk by chunk)",
+            SubspaceWarning,
+            stacklevel=3,
+        )
+        lfac = _qr_lfactor(us, ys, i, rms_np, j_total)
+        project = True
+    sv, uvec = _project_svd(lfac, i=i, m=m, l=l, project=project)
+    sv_np = np.asarray(sv)
+    if not np.isfinite(sv_np).all():
+        raise SubspaceError(
+            "the SVD of the subspace projection produced non-finite values: the triangular "
+            "factor is numerically broken (inputs nearly collinear or data badly scaled); "
+            "try fewer block_rows or rescale/clean the data"
+        )
+
+    # ---- order on the host -------------------------------------------------------------------
+    nmax = _max_order(i, l)
+    if order is None:
+        cap = nmax if max_order is None else min(int(max_order), nmax)
+        order = choose_order(sv_np, rule=order_rule, threshold=threshold, max_order=cap)
+
+    # ---- stage 2: A, C, then B, D, x0 ---------------------------------------------------------
+    a_s, c_s = _ac(lfac, uvec, sv, n=order, i=i, m=m, l=l, method=mth)
+    a_np = np.asarray(a_s)
+    c_np = np.asarray(c_s) * rms_np[m:, None]
+    if not (np.isfinite(a_np).all() and np.isfinite(c_np).all()):
+        raise SubspaceError(
+            f"A or C came out non-finite (order={order}, block_rows={i}): the order is probably "
+            "larger than the data support (near-zero singular values); choose a smaller order"
+        )
+    rho = float(np.max(np.abs(np.linalg.eigvals(a_np))))
+    if rho > 1.0:
+        growth = max(lengths) * math.log(rho)
+        if growth > 30.0:
+            raise SubspaceError(
+                f"the identified A is unstable (spectral radius {rho:.6g}); open-loop "
+                f"simulation over {max(lengths)} samples would grow by e^{growth:.0f}, so B, D "
+                "and x0 cannot be fitted by simulation. Try another order, more block_rows, or "
+                "check the data (drift, integrating outputs)"
+            )
+        warnings.warn(
+            f"the identified A is unstable (spectral radius {rho:.6g})",
+            SubspaceWarning,
+            stacklevel=3,
+        )
+    b_np, d_np, x0 = _fit_bdx0(us, ys, lag0s, a_np, c_np)
+    if not (np.isfinite(b_np).all() and np.isfinite(d_np).all() and np.isfinite(x0).all()):
+        raise SubspaceError(
+            "B, D or x0 came out non-finite: the simulation regressors are degenerate "
+            "(unobservable A, C or an input that is zero in practice); try another order"
+        )
+    return SubspaceResult(
+        A=jnp.asarray(a_np),
+        B=jnp.asarray(b_np),
+        C=jnp.asarray(c_np),
+        D=jnp.asarray(d_np),
+        x0=jnp.asarray(x0),
+        singular_values=jnp.asarray(sv_np),
+        order=int(order),
+        block_rows=i,
+        method=mth,
+    )
