@@ -30,6 +30,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--order", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--block-rows", type=int, default=None, help="subspace block rows (default: lpvjax's)")
     ap.add_argument("--noise", type=float, default=1e-3, help="voltage noise std (V)")
     ap.add_argument("--soc-lo", type=float, default=0.1, help="SoC range for the R0 comparison")
     ap.add_argument("--soc-hi", type=float, default=0.9)
@@ -38,12 +39,14 @@ def main(argv=None) -> int:
     campaign = make_campaign(seed=a.seed, noise_std=a.noise)
     params = a123_like_params(campaign.temperatures)
     t0 = time.perf_counter()
-    fit = fit_campaign(campaign, order=a.order)
+    kw = {} if a.block_rows is None else {"block_rows": a.block_rows}
+    fit = fit_campaign(campaign, order=a.order, **kw)
     t_fit = time.perf_counter() - t0
     scores = validate_campaign(fit.model, campaign)
     grid = np.linspace(a.soc_lo, a.soc_hi, 81)
 
-    print(f"synthetic A123-like campaign, seed {a.seed}, noise {1e3 * a.noise:g} mV, order {a.order}; "
+    print(f"synthetic A123-like campaign, seed {a.seed}, noise {1e3 * a.noise:g} mV, order {a.order}, "
+          f"block rows {fit.isothermal[0].subspace.block_rows}; "
           f"identification of {len(fit.isothermal)} temperatures took {t_fit:.2f} s\n")
     hdr = ["T/degC", "tau true/s", "tau ident/s", "max tau err %", "max R0 err % (dis/chg)", "fit RMS/mV", "val RMS/mV"]
     rows, ok = [], True

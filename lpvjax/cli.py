@@ -157,28 +157,40 @@ def cmd_demo(args) -> int:
     folder = write_campaign(out / "campaign", seed=args.seed)
     campaign = load_campaign(folder)
     stages.append(("generate + load synthetic A123-like campaign", time.perf_counter() - t0))
-    print(f"synthetic campaign: {len(campaign.tests)} tests at {', '.join(f'{t:g}' for t in campaign.temperatures)} degC -> {folder}")
+    print(f"synthetic campaign (known truth, 1 mV noise): {len(campaign.tests)} tests at "
+          f"{', '.join(f'{t:g}' for t in campaign.temperatures)} degC -> {folder}")
 
     t0 = time.perf_counter()
     fit = fit_campaign(campaign, order=args.order, progress=_say)
-    stages.append(("subspace identification (all temperatures)", time.perf_counter() - t0))
-    print(f"\norder chosen per temperature (largest singular-value gap): "
+    stages.append(("subspace identification, all temperatures", time.perf_counter() - t0))
+    print("\norder chosen per temperature (largest singular-value gap): "
           + ", ".join(f"{t:g}: {o}" for t, o in fit.order_votes) + f" -> common order {fit.order}")
     _print_fit(fit)
     save_model(fit.model, out / "model_subspace.json", {"kind": "subspace"})
 
     t0 = time.perf_counter()
-    scores = validate_campaign(fit.model, campaign)
-    stages.append(("validation simulation", time.perf_counter() - t0))
-    print("\nopen-loop simulation error, subspace model (noise level 1 mV):")
-    _print_table(
-        [[s.file, s.role, f"{s.temperature_c:g}", f"{s.rms_mv:.2f}", f"{s.rms_mv_soc_5_95:.2f}"] for s in scores],
-        ["file", "role", "T/degC", "RMS/mV", "RMS 5-95% SoC/mV"],
-    )
-    print("\nnot yet available in this version: joint refinement over temperature, discrepancy diagnosis.")
+    refined, _ = _refine_step(fit.model, campaign, args.max_steps)
+    stages.append(("joint refinement over all temperatures", time.perf_counter() - t0))
+    save_model(refined, out / "model_refined.json", {"kind": "refined"})
+
+    t0 = time.perf_counter()
+    before, after = validate_campaign(fit.model, campaign), validate_campaign(refined, campaign)
+    stages.append(("validation simulation (both models)", time.perf_counter() - t0))
+    print("\nopen-loop RMS voltage error in mV (Hu & Yurkovich Table 1 layout; noise level 1 mV):")
+    rows = []
+    for temp in campaign.temperatures:
+        cell = []
+        for role in ("fit", "validate"):
+            for scores in (before, after):
+                v = [x.rms_mv for x in scores if x.temperature_c == temp and x.role == role]
+                cell.append(f"{v[0]:.3f}" if v else "-")
+        rows.append([f"{temp:g}", *cell])
+    _print_table(rows, ["T/degC", "fit: subspace", "fit: refined", "validation: subspace", "validation: refined"])
+    print("\nnot yet in this version: discrepancy diagnosis and repair, figures.")
     print("\nstage timings:")
     for name, sec in stages:
         print(f"  {name:<48s} {sec:6.2f} s")
+    print(f"  {'total':<48s} {sum(s for _, s in stages):6.2f} s")
     print(f"outputs in {out}/")
     return EXIT_OK
 
@@ -193,12 +205,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser(
         "demo", help="run the method end to end on the built-in synthetic campaign",
-        description="Generate the built-in synthetic A123-like campaign, identify it and validate it.",
+        description="Generate the built-in synthetic A123-like campaign, identify every temperature, "
+        "refine jointly, and validate both models.",
         epilog="example: lpvjax demo -o lpvjax-demo",
     )
     d.add_argument("-o", "--output", default="lpvjax-demo", help="folder for the campaign, models and figures")
     d.add_argument("--seed", type=int, default=0, help="seed of the synthetic campaign")
     d.add_argument("--order", type=int, default=None, help="fix the model order (default: from singular values)")
+    d.add_argument("--max-steps", type=int, default=100, help="Levenberg-Marquardt step budget of the refinement")
     d.set_defaults(func=cmd_demo)
 
     f = sub.add_parser(
@@ -212,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--max-order", type=int, default=6, help="largest order the singular-value gap may choose")
     f.add_argument("--soc-knots", type=_knots, default=None, help="comma-separated SoC knots (default: every 10%%)")
     f.add_argument("--period", type=float, default=1.0, help="identification sampling period in s (default 1)")
-    f.add_argument("--block-rows", type=int, default=10, help="subspace block rows i (default 10)")
+    f.add_argument("--block-rows", type=int, default=40, help="subspace block rows i (default 40)")
     f.add_argument("--method", choices=("n4sid", "moesp"), default="n4sid")
     f.add_argument("--refine", action="store_true", help="refine all temperatures jointly after identification")
     f.add_argument("--max-steps", type=int, default=100, help="Levenberg-Marquardt step budget for --refine")

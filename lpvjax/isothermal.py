@@ -31,6 +31,12 @@ from .scheduling import check_excitation, scheduling_input, spline_basis, valida
 from ._lti import simulate_lti
 from .standard_form import to_standard_form
 
+#: Default subspace block rows at a 1 s period.  The horizon must see the slow branch: on the
+#: synthetic A123-like cell (tau 15 s and 120 s, 1 mV noise) the slow time constant came back
+#: 67 % off with 10 block rows, ~20 % off with 20 and within 3.2 % with 40
+#: (benchmarks/bench_subspace.py --block-rows ...).
+DEFAULT_BLOCK_ROWS = 40
+
 #: Directions, in the order of the blocks of ``mu``.
 DIRECTIONS = ("charge", "discharge")
 
@@ -217,7 +223,7 @@ def identify_isothermal(
     *,
     order: int | None = None,
     max_order: int = 10,
-    block_rows: int = 10,
+    block_rows: int = DEFAULT_BLOCK_ROWS,
     method: str = "n4sid",
     period_s: float | None = 1.0,
     check: bool = True,
@@ -230,7 +236,8 @@ def identify_isothermal(
         soc_knots: spline knots (SoC fractions, strictly inside the range covered).
         order: model order; ``None`` chooses it from the largest gap of the
             singular values up to ``max_order``.
-        block_rows: subspace block rows ``i``.
+        block_rows: subspace block rows ``i`` (the horizon, in samples, over which the
+            dynamics are seen; default :data:`DEFAULT_BLOCK_ROWS`).
         method: ``"n4sid"`` (robust combined, Van Overschee & De Moor) or ``"moesp"``.
         period_s: identification sampling period (s). Data sampled faster are
             averaged down to it (anti-aliasing), data sampled slower keep their

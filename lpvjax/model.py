@@ -8,8 +8,9 @@ quantities of the RC reading of the standard form:
 - ``r0_coef[t, d, :]``: spline coefficients of the series resistance R0(z, dir) (ohm),
 
 with direction ``d`` 0 = charge, 1 = discharge and SoC splines
-``R(z) = c_0 + sum_j c_j max(z - rho_j, 0)``.  Between temperature knots the
-coefficients (and ``log_tau``) are interpolated linearly in temperature.
+``R(z) = c_0 + sum_j c_j max(z - rho_j, 0)``.  Between temperature knots
+the log resistances at the SoC nodes and ``log_tau`` are interpolated
+linearly in 1/T (Arrhenius), or the coefficients linearly in T.
 Storing time constants rather than eigenvalues makes the model independent
 of the sampling period: a branch is discretised exactly (zero-order hold)
 over each sample's own ``dt``, ``x+ = exp(-dt/tau) x + R (1 - exp(-dt/tau)) i``.
@@ -20,6 +21,7 @@ differentiated and refined (:mod:`lpvjax.simulate`, :mod:`lpvjax.refine`).
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -42,6 +44,10 @@ class LPVModel(eqx.Module):
         log_tau: log time constants (log s), shape (n_T, n), ascending in k.
         r_coef: branch-resistance spline coefficients (ohm), shape (n_T, n, 2, s+1).
         r0_coef: series-resistance spline coefficients (ohm), shape (n_T, 2, s+1).
+        interpolation: between temperature knots, ``"arrhenius"`` (default:
+            log resistances at the SoC nodes and log time constants linear in
+            1/T, exact for Arrhenius parameters; needs positive resistances at
+            the nodes) or ``"linear"`` (coefficients and log tau linear in T).
     """
 
     temperatures_c: Float[Array, " n_T"]
@@ -49,6 +55,13 @@ class LPVModel(eqx.Module):
     log_tau: Float[Array, "n_T n"]
     r_coef: Float[Array, "n_T n 2 s1"]
     r0_coef: Float[Array, "n_T 2 s1"]
+    interpolation: str = eqx.field(static=True, default="arrhenius")
+
+    def __check_init__(self):
+        if self.interpolation not in INTERPOLATIONS:
+            raise LpvjaxError(
+                f"interpolation {self.interpolation!r} is unknown; use one of {', '.join(INTERPOLATIONS)}."
+            )
 
     @property
     def order(self) -> int:
@@ -80,6 +93,42 @@ def _basis(z, knots):
     return jnp.concatenate([jnp.ones_like(z)[..., None], spline_basis(z, knots)], -1)
 
 
+INTERPOLATIONS = ("arrhenius", "linear")
+
+
+def node_matrix(knots: np.ndarray) -> np.ndarray:
+    """``M`` with ``values_at_nodes = M @ spline_coefficients``; nodes are the knots and SoC 1."""
+    nodes = np.concatenate([knots, [1.0]])
+    return np.concatenate([np.ones((nodes.size, 1)), np.maximum(nodes[:, None] - knots[None, :], 0.0)], axis=1)
+
+
+def coef_to_nodes(coef: Array, knots: Array) -> Array:
+    """Spline coefficients (..., s+1) -> values at the nodes (knots and SoC 1), (..., s+1)."""
+    nodes = jnp.concatenate([knots, jnp.ones(1)])
+    return coef[..., :1] + jnp.sum(coef[..., None, 1:] * jnp.maximum(nodes[:, None] - knots[None, :], 0.0), -1)
+
+
+def nodes_to_coef(values: Array, knots: Array) -> Array:
+    """Values at the nodes (..., s+1) -> spline coefficients (inverse of :func:`coef_to_nodes`)."""
+    nodes = jnp.concatenate([knots, jnp.ones(1)])
+    slopes = jnp.diff(values, axis=-1) / jnp.diff(nodes)
+    return jnp.concatenate([values[..., :1], slopes[..., :1], jnp.diff(slopes, axis=-1)], axis=-1)
+
+
+def temperature_weights(grid: Array, temperature_c: Array, interpolation: str) -> tuple[Array, Array]:
+    """Segment index ``k`` and weight ``w`` of each temperature between grid knots k and k+1.
+
+    ``"arrhenius"`` interpolates in ``1 / T`` (kelvin), ``"linear"`` in degC;
+    outside the grid the end segments extend (extrapolation).
+    """
+    k = jnp.clip(jnp.searchsorted(grid, temperature_c, side="right") - 1, 0, grid.shape[0] - 2)
+    if interpolation == "arrhenius":
+        u, ug = 1.0 / (temperature_c + 273.15), 1.0 / (grid + 273.15)
+    else:
+        u, ug = temperature_c, grid
+    return k, (u - ug[k]) / (ug[k + 1] - ug[k])
+
+
 def _interp_temperature(model: LPVModel, temperature_c, extrapolate: bool):
     tg = model.temperatures_c
     temp = jnp.asarray(temperature_c, jnp.float64)
@@ -94,16 +143,21 @@ def _interp_temperature(model: LPVModel, temperature_c, extrapolate: bool):
             temp,
             (temp < tg[0] - 1e-9) | (temp > tg[-1] + 1e-9),
             "temperature outside the model's temperature grid; identify a model at that temperature "
-            "or pass extrapolate=True to extend it linearly.",
+            "or pass extrapolate=True to extend it.",
         )
-    k = jnp.clip(jnp.searchsorted(tg, temp, side="right") - 1, 0, tg.shape[0] - 2)
-    w = (temp - tg[k]) / (tg[k + 1] - tg[k])
+    k, w = temperature_weights(tg, temp, model.interpolation)
 
     def lerp(a):
         wa = w.reshape(w.shape + (1,) * (a.ndim - 1))
         return a[k] * (1.0 - wa) + a[k + 1] * wa
 
-    return lerp(model.log_tau), lerp(model.r_coef), lerp(model.r0_coef)
+    if model.interpolation == "linear":
+        return lerp(model.log_tau), lerp(model.r_coef), lerp(model.r0_coef)
+    # Arrhenius: log resistance at each node linear in 1/T (exact for R = R_ref exp(Ea / (Rgas T)))
+    def log_lerp(coef):
+        return nodes_to_coef(jnp.exp(lerp(jnp.log(coef_to_nodes(coef, model.knots)))), model.knots)
+
+    return lerp(model.log_tau), log_lerp(model.r_coef), log_lerp(model.r0_coef)
 
 
 def check_temperatures(model: LPVModel, temperatures: Sequence[float], *, extrapolate: bool, what: str) -> None:
@@ -120,14 +174,21 @@ def check_temperatures(model: LPVModel, temperatures: Sequence[float], *, extrap
         )
 
 
-def from_isothermal(models: Sequence[IsothermalModel], temperatures_c: Sequence[float] | None = None) -> LPVModel:
+def from_isothermal(
+    models: Sequence[IsothermalModel],
+    temperatures_c: Sequence[float] | None = None,
+    *,
+    interpolation: str = "arrhenius",
+) -> LPVModel:
     """Interpolate standardised isothermal models over temperature into one :class:`LPVModel`.
 
     All models must share the SoC knots and the order and be in the diagonal
     RC standard form.  With ``temperatures_c`` the grid may be coarser than
     the models' temperatures: each grid point takes the coefficients linearly
     interpolated from the two nearest models (refine the result to fit all
-    temperatures jointly).
+    temperatures jointly).  ``interpolation`` is ``"arrhenius"`` or
+    ``"linear"`` (see :class:`LPVModel`); Arrhenius needs positive node
+    resistances and falls back to linear, with a warning, where they are not.
     """
     models = sorted(models, key=lambda m: m.temperature_c)
     if not models:
@@ -155,11 +216,27 @@ def from_isothermal(models: Sequence[IsothermalModel], temperatures_c: Sequence[
         for d in range(2):
             r_coef[a, :, d, :] = m.B[:, d * s1 : (d + 1) * s1] / (1.0 - lam)[:, None]
             r0_coef[a, d, :] = -m.D[0, d * s1 : (d + 1) * s1]
-    full = LPVModel(jnp.asarray(temps), jnp.asarray(knots), jnp.asarray(log_tau), jnp.asarray(r_coef), jnp.asarray(r0_coef))
+    if interpolation == "arrhenius" and len(models) > 1:
+        M = node_matrix(knots)
+        for name, coef in (("R0", r0_coef), ("R_k", r_coef)):
+            vals = coef @ M.T
+            if np.any(vals <= 0):
+                idx = np.argwhere(vals <= 0)[0]
+                warnings.warn(
+                    f"from_isothermal: {name} is not positive at every SoC node (first at "
+                    f"{temps[idx[0]]:g} degC, {vals[tuple(idx)]:.3g} ohm), so Arrhenius (log) interpolation "
+                    "over temperature is impossible; using linear interpolation. Refining the model "
+                    "(lpvjax.refine) makes every resistance positive.",
+                    stacklevel=2,
+                )
+                interpolation = "linear"
+                break
+    full = LPVModel(jnp.asarray(temps), jnp.asarray(knots), jnp.asarray(log_tau), jnp.asarray(r_coef),
+                    jnp.asarray(r0_coef), interpolation)
     if temperatures_c is None:
         return full
     grid = np.asarray(temperatures_c, np.float64)
     if np.any(np.diff(grid) <= 0):
         raise LpvjaxError(f"temperatures_c {grid.tolist()} must be strictly increasing.")
     lt, rc, r0c = full.at_temperature(jnp.asarray(grid), extrapolate=True)
-    return LPVModel(jnp.asarray(grid), jnp.asarray(knots), lt, rc, r0c)
+    return LPVModel(jnp.asarray(grid), jnp.asarray(knots), lt, rc, r0c, full.interpolation)

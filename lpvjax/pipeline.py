@@ -17,7 +17,7 @@ import numpy as np
 from .campaign import Campaign
 from .data import Test
 from .errors import LpvjaxError
-from .isothermal import IsothermalResult, identify_isothermal
+from .isothermal import DEFAULT_BLOCK_ROWS, IsothermalResult, identify_isothermal
 from .model import LPVModel, check_temperatures, from_isothermal
 from .ocv import OCVTable
 from .simulate import simulate
@@ -75,7 +75,7 @@ def fit_campaign(
     order: int | None = None,
     max_order: int = 6,
     soc_knots: Sequence[float] | None = None,
-    block_rows: int = 10,
+    block_rows: int = DEFAULT_BLOCK_ROWS,
     method: str = "n4sid",
     period_s: float | None = 1.0,
     progress: Callable[[str], None] | None = None,

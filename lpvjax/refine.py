@@ -39,7 +39,7 @@ from jaxtyping import Array, Float
 
 from .data import Test, soc
 from .errors import LpvjaxError
-from .model import LPVModel, check_temperatures
+from .model import LPVModel, check_temperatures, node_matrix, nodes_to_coef, temperature_weights
 from .ocv import OCVTable, check_coverage
 from ._lapack_threads import single_thread_lapack
 from ._sensitivity import isothermal_response, node_basis
@@ -56,12 +56,6 @@ class RefineParams(eqx.Module):
     log_r: Float[Array, "n_T n 2 s1"]
     log_r0: Float[Array, "n_T 2 s1"]
     x0: Float[Array, "n_e n"]
-
-
-def node_matrix(knots: np.ndarray) -> np.ndarray:
-    """``M`` with ``values_at_nodes = M @ spline_coefficients``; nodes are the knots and SoC 1."""
-    nodes = np.concatenate([knots, [1.0]])
-    return np.concatenate([np.ones((nodes.size, 1)), np.maximum(nodes[:, None] - knots[None, :], 0.0)], axis=1)
 
 
 def _log_nodes(coef: np.ndarray, M: np.ndarray, what: str, warn: list[str]) -> np.ndarray:
@@ -91,14 +85,15 @@ def to_params(model: LPVModel, n_tests: int, warn: list[str] | None = None) -> R
     )
 
 
-def to_model(params: RefineParams, template: LPVModel, m_inv: Array) -> LPVModel:
-    """The :class:`LPVModel` of ``params`` (grid and knots from ``template``)."""
+def to_model(params: RefineParams, template: LPVModel) -> LPVModel:
+    """The :class:`LPVModel` of ``params`` (grid, knots and interpolation from ``template``)."""
     return LPVModel(
         template.temperatures_c,
         template.knots,
         params.log_tau,
-        jnp.exp(params.log_r) @ m_inv.T,
-        jnp.exp(params.log_r0) @ m_inv.T,
+        nodes_to_coef(jnp.exp(params.log_r), template.knots),
+        nodes_to_coef(jnp.exp(params.log_r0), template.knots),
+        template.interpolation,
     )
 
 
@@ -117,6 +112,7 @@ class Batch(eqx.Module):
     h: Array
     t_index: Array
     t_weight: Array
+    log_interpolation: bool = eqx.field(static=True)
     n_samples: np.ndarray
     sources: tuple[str, ...] = eqx.field(static=True)
 
@@ -145,21 +141,19 @@ def make_batch(
     if np.any(~np.isfinite(w)) or np.any(w < 0):
         raise LpvjaxError(f"weights {w.tolist()} must be finite and non-negative.")
     knots = np.asarray(model.knots)
-    m_inv = jnp.asarray(np.linalg.inv(node_matrix(knots)))
+    m_inv = jnp.asarray(np.linalg.inv(node_matrix(knots)))  # host-side, once
     h = jax.vmap(node_basis, in_axes=(0, 0, None, None))(
         jnp.asarray(rows["z"]), jnp.asarray(rows["current"]), m_inv, jnp.asarray(knots))
-    grid = np.asarray(model.temperatures_c)
     temps = np.array([t.temperature_c for t in tests])
-    if grid.size == 1:
+    if np.asarray(model.temperatures_c).size == 1:
         t_index, t_weight = np.zeros(len(tests), int), np.zeros(len(tests))
     else:
-        t_index = np.clip(np.searchsorted(grid, temps, side="right") - 1, 0, grid.size - 2)
-        t_weight = (temps - grid[t_index]) / (grid[t_index + 1] - grid[t_index])
+        t_index, t_weight = temperature_weights(model.temperatures_c, jnp.asarray(temps), model.interpolation)
     return Batch(
         *(jnp.asarray(rows[k]) for k in ("dt", "current", "z")),
         jnp.asarray(temps),
         *(jnp.asarray(rows[k]) for k in ("y", "mask")),
-        jnp.asarray(w), h, jnp.asarray(t_index), jnp.asarray(t_weight),
+        jnp.asarray(w), h, jnp.asarray(t_index), jnp.asarray(t_weight), model.interpolation == "arrhenius",
         np.array([t.n_samples for t in tests]), tuple(t.source for t in tests),
     )
 
@@ -174,8 +168,8 @@ def _second_diff(x: Array, axis: int) -> Array:
 def local_parameters(params: RefineParams, batch: Batch) -> tuple[Array, Array, Array, Array]:
     """Each test's parameters at its own temperature: ``(log_tau, R nodes, R0 nodes, x0)``, batched.
 
-    Node values (not their logs) are interpolated linearly in temperature,
-    like the spline coefficients of :class:`LPVModel`; ``log_tau`` likewise.
+    The interpolation over temperature is the model's (see :class:`LPVModel`):
+    log node values linear in 1/T (Arrhenius) or node values linear in T.
     """
     a, w = batch.t_index, batch.t_weight
     b = jnp.minimum(a + 1, params.log_tau.shape[0] - 1)
@@ -184,12 +178,11 @@ def local_parameters(params: RefineParams, batch: Batch) -> tuple[Array, Array, 
         wx = wx.reshape(wx.shape + (1,) * (x.ndim - 1))
         return x[a] * (1.0 - wx) + x[b] * wx
 
-    return (
-        lerp(params.log_tau, w),
-        lerp(jnp.exp(params.log_r), w),
-        lerp(jnp.exp(params.log_r0), w),
-        params.x0 * _X0_SCALE,
-    )
+    if batch.log_interpolation:  # Arrhenius: log node values linear in 1/T
+        r, r0 = jnp.exp(lerp(params.log_r, w)), jnp.exp(lerp(params.log_r0, w))
+    else:
+        r, r0 = lerp(jnp.exp(params.log_r), w), lerp(jnp.exp(params.log_r0), w)
+    return lerp(params.log_tau, w), r, r0, params.x0 * _X0_SCALE
 
 
 def residuals(
@@ -296,13 +289,14 @@ def refine(
     ocv: OCVTable,
     *,
     weights: Sequence[float] | None = None,
-    smooth_soc: float = 0.0,
-    smooth_temperature: float = 0.0,
+    smooth_soc: float = 1e-3,
+    smooth_temperature: float = 1e-3,
     fit_initial_state: bool = True,
     max_steps: int = 100,
-    rtol: float = 1e-6,
-    atol: float = 1e-8,
+    rtol: float = 1e-4,
+    atol: float = 1e-6,
     extrapolate: bool = False,
+    interpolation: str | None = "arrhenius",
     progress: bool | Callable[[int, float], None] = False,
 ) -> RefineResult:
     """Refine ``model`` on ``tests`` (all temperatures jointly) by Levenberg-Marquardt.
@@ -314,22 +308,32 @@ def refine(
         weights: one non-negative weight per test (default 1); 0 excludes a test.
         smooth_soc, smooth_temperature: weights of the second-difference
             penalties on the log parameters across SoC nodes and temperature
-            knots (a unit penalty costs as much as 1 mV^2 of squared RMS).
+            knots (a unit penalty costs as much as 1 mV^2 of squared RMS).  The
+            small defaults barely bias the fit; they remove the flat directions
+            (parameters the data do not determine) in which LM otherwise creeps
+            without meeting its tolerance.
         fit_initial_state: also fit each test's initial branch voltages.
         max_steps: LM step budget.
         rtol, atol: optimistix convergence tolerances.
         extrapolate: allow test temperatures outside the model's grid.
+        interpolation: temperature interpolation of the refined model
+            (``"arrhenius"`` or ``"linear"``, see :class:`LPVModel`); ``None``
+            keeps the starting model's.  Arrhenius needs positive resistances,
+            which the log parameterisation guarantees, so a subspace model that
+            fell back to linear interpolation becomes Arrhenius here.
         progress: True prints ``step``/``cost`` as it goes; a callable gets ``(step, cost)``.
     """
     tests = list(tests)
     if not tests:
         raise LpvjaxError("refine: no tests given.")
     check_temperatures(model, [t.temperature_c for t in tests], extrapolate=extrapolate, what="refine")
+    if interpolation is not None and interpolation != model.interpolation:
+        model = LPVModel(
+            model.temperatures_c, model.knots, model.log_tau, model.r_coef, model.r0_coef, interpolation)
     notes: list[str] = []
     params0 = to_params(model, len(tests), notes)
     for msg in notes:
         warnings.warn(msg, stacklevel=2)
-    m_inv = jnp.asarray(np.linalg.inv(node_matrix(np.asarray(model.knots))))
     batch = make_batch(tests, ocv, weights, extrapolate, model)
     prob = _Problem(batch, jnp.asarray(float(smooth_soc)), jnp.asarray(float(smooth_temperature)),
                     jnp.asarray(1.0 if fit_initial_state else 0.0))
@@ -361,6 +365,6 @@ def refine(
     seconds = time.perf_counter() - t0
     x0 = np.asarray(p_best.x0) * _X0_SCALE if fit_initial_state else np.zeros((len(tests), model.order))
     return RefineResult(
-        to_model(p_best, model, m_inv), x0, rms0, rms1, batch.sources, status, n_steps, cost0, cost1, seconds,
+        to_model(p_best, model), x0, rms0, rms1, batch.sources, status, n_steps, cost0, cost1, seconds,
         tuple(notes),
     )

@@ -35,6 +35,7 @@ def save_model(model: LPVModel, path: str | os.PathLike, metadata: dict[str, Any
     """Write ``model`` (and JSON-able ``metadata``) to ``path``; returns the path."""
     path = Path(path)
     body = {f: np.asarray(getattr(model, f)).tolist() for f in _FIELDS}
+    body["temperature_interpolation"] = model.interpolation
     doc = {"format": FORMAT, "version": VERSION, "model": body, "metadata": metadata or {}}
     path.write_text(json.dumps(doc) + "\n")
     return path
@@ -75,5 +76,8 @@ def load_model(path: str | os.PathLike) -> tuple[LPVModel, dict[str, Any]]:
     for f, shape in expect.items():
         if arrays[f].shape != shape:
             raise ModelFileError(f"{path}: field 'model.{f}' has shape {arrays[f].shape}, expected {shape}.")
-    model = LPVModel(*(jnp.asarray(arrays[f]) for f in _FIELDS))
+    interp = body.get("temperature_interpolation")
+    if interp is None:
+        raise ModelFileError(f"{path}: field 'model.temperature_interpolation' is missing; the file is incomplete.")
+    model = LPVModel(*(jnp.asarray(arrays[f]) for f in _FIELDS), str(interp))
     return model, dict(doc.get("metadata") or {})

@@ -128,11 +128,17 @@ def test_simulator_hand_computed_step():
 
 def test_temperature_interpolation_and_errors():
     a, b = _iso(0.0, lam=(0.8, 0.98), r0=0.03), _iso(20.0, lam=(0.9, 0.99), r0=0.01)
-    lpv = from_isothermal([b, a])  # order does not matter
-    r0, _, tau = lpv.resistances(0.5, 10.0, 1)
+    lin = from_isothermal([b, a], interpolation="linear")  # order does not matter
+    r0, _, tau = lin.resistances(0.5, 10.0, 1)
     assert float(r0) == pytest.approx(0.02)
     tau_a, tau_b = -1 / np.log([0.8, 0.98]), -1 / np.log([0.9, 0.99])
     np.testing.assert_allclose(tau, np.exp(0.5 * (np.log(tau_a) + np.log(tau_b))), rtol=1e-12)
+    # Arrhenius (default): log R and log tau linear in 1/T_K
+    lpv = from_isothermal([b, a])
+    u = (1 / 283.15 - 1 / 273.15) / (1 / 293.15 - 1 / 273.15)
+    r0, _, tau = lpv.resistances(0.5, 10.0, 1)
+    assert float(r0) == pytest.approx(np.exp((1 - u) * np.log(0.03) + u * np.log(0.01)), rel=1e-12)
+    np.testing.assert_allclose(tau, np.exp((1 - u) * np.log(tau_a) + u * np.log(tau_b)), rtol=1e-12)
     ocv = make_ocv_table([0.0, 1.0], 25.0, [3.0, 3.5])
     with pytest.raises(LpvjaxError, match=r"temperature\(s\) \[30.0\] degC are outside the model's range \[0, 20\]"):
         simulate(lpv, _test_at(30.0), ocv)
@@ -144,6 +150,37 @@ def test_temperature_interpolation_and_errors():
     with pytest.raises(LpvjaxError, match="same order and soc_knots"):
         bad = IsothermalModel(5.0, 1.0, np.array([0.5]), np.diag([0.9]), np.ones((1, 4)), -np.ones((1, 1)), np.ones((1, 4)), "diagonal", np.ones(2))
         from_isothermal([a, bad])
+
+
+def test_arrhenius_interpolation_is_exact_for_arrhenius_parameters():
+    ea_over_r = 3500.0  # K
+
+    def scale(temp):
+        return np.exp(ea_over_r * (1 / (temp + 273.15) - 1 / 298.15))
+
+    models = [_iso(t, r0=0.01 * scale(t)) for t in (-10.0, 10.0, 40.0)]
+    lpv = from_isothermal(models)
+    z = np.linspace(0.1, 0.9, 9)
+    for temp in (-3.0, 0.0, 25.0, 33.0):
+        np.testing.assert_allclose(np.asarray(lpv.resistances(z, temp, 1)[0]),
+                                   np.asarray(from_isothermal([_iso(temp, r0=0.01 * scale(temp))]).resistances(z, temp, 1)[0]),
+                                   rtol=1e-12)
+
+
+def test_node_coefficient_round_trip(rng):
+    from lpvjax.model import coef_to_nodes, node_matrix, nodes_to_coef
+
+    c = rng.standard_normal((3, len(KNOTS) + 1))
+    v = np.asarray(coef_to_nodes(c, KNOTS))
+    np.testing.assert_allclose(v, c @ node_matrix(KNOTS).T, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(nodes_to_coef(v, KNOTS)), c, atol=1e-13)
+
+
+def test_negative_nodes_fall_back_to_linear():
+    bad = _iso(0.0, r0=-0.001)
+    with pytest.warns(UserWarning, match="not positive at every SoC node.*linear interpolation"):
+        m = from_isothermal([bad, _iso(20.0)])
+    assert m.interpolation == "linear"
 
 
 def test_gradient_through_simulator():

@@ -11,7 +11,7 @@ from lpvjax.data import make_test, soc
 from lpvjax.errors import LpvjaxError
 from lpvjax.model import LPVModel
 from lpvjax.ocv import make_ocv_table
-from lpvjax.refine import local_parameters, make_batch, node_matrix, refine, to_model, to_params
+from lpvjax.refine import local_parameters, make_batch, refine, to_model, to_params
 from lpvjax.simulate import lpv_overvoltage, sample_periods, simulate
 
 KNOTS = np.array([0.3, 0.6])
@@ -65,7 +65,7 @@ def test_response_matches_simulator_and_autodiff():
 
 def test_node_parameterisation_round_trip():
     model = _truth()
-    back = to_model(to_params(model, 1), model, jnp.asarray(np.linalg.inv(node_matrix(KNOTS))))
+    back = to_model(to_params(model, 1), model)
     np.testing.assert_allclose(np.asarray(back.r_coef), np.asarray(model.r_coef), rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(np.asarray(back.r0_coef), np.asarray(model.r0_coef), rtol=1e-12, atol=1e-15)
 
