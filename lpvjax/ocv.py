@@ -59,13 +59,13 @@ class OCVTable(eqx.Module):
         self, z: ArrayLike, temperature_c: ArrayLike, *, extrapolate: bool = False
     ) -> Float[Array, "..."]:
         """OCV (V) at SoC ``z`` and temperature ``temperature_c`` (broadcast)."""
-        return _evaluate(self, z, temperature_c, extrapolate, derivative=False)
+        return _evaluate_padded(self, z, temperature_c, extrapolate, derivative=False)
 
     def dz(
         self, z: ArrayLike, temperature_c: ArrayLike, *, extrapolate: bool = False
     ) -> Float[Array, "..."]:
         """dOCV/dz (V per unit SoC) at ``z``, ``temperature_c`` (segment slope)."""
-        return _evaluate(self, z, temperature_c, extrapolate, derivative=True)
+        return _evaluate_padded(self, z, temperature_c, extrapolate, derivative=True)
 
     @property
     def soc_range(self) -> tuple[float, float]:
@@ -99,6 +99,25 @@ def _segment(grid: Array, x: Array) -> tuple[Array, Array]:
     return k, w
 
 
+#: Host calls are padded to a multiple of this many points so that one compiled evaluator
+#: serves arrays of any length (padding repeats the first point and is cut off).
+_PAD = 4096
+
+
+def _evaluate_padded(table: OCVTable, z, temperature_c, extrapolate: bool, derivative: bool):
+    """Evaluate on the host with padded shapes (no recompiling per length); trace through otherwise."""
+    if any(isinstance(x, jax.core.Tracer) for x in (z, temperature_c, table.ocv_v)):
+        return _evaluate(table, z, temperature_c, extrapolate, derivative)
+    z, temp = np.broadcast_arrays(np.asarray(z, np.float64), np.asarray(temperature_c, np.float64))
+    shape, n = z.shape, z.size
+    if n == 0:
+        return jnp.zeros(shape)
+    total = -(-n // _PAD) * _PAD
+    zf, tf = (np.concatenate([a.ravel(), np.full(total - n, a.ravel()[0])]) for a in (z, temp))
+    return _evaluate(table, zf, tf, extrapolate, derivative)[:n].reshape(shape)
+
+
+@eqx.filter_jit
 def _evaluate(table: OCVTable, z, temperature_c, extrapolate: bool, derivative: bool):
     z, temp = jnp.broadcast_arrays(jnp.asarray(z, jnp.float64), jnp.asarray(temperature_c, jnp.float64))
     s, tg, v = (jnp.asarray(x) for x in (table.soc, table.temperature_c, table.ocv_v))

@@ -87,6 +87,17 @@ def lpv_overvoltage(
 _lpv_overvoltage_jit = eqx.filter_jit(lpv_overvoltage)
 
 
+#: Simulations are padded to a multiple of this many samples, so that tests of different
+#: lengths share compiled programs (padding carries zero current and is cut off).
+PAD_MULTIPLE = 4096
+
+
+def _pad(a: np.ndarray, value: float) -> np.ndarray:
+    n = a.shape[0]
+    total = -(-n // PAD_MULTIPLE) * PAD_MULTIPLE
+    return np.concatenate([a, np.full(total - n, value)])
+
+
 def sample_periods(time_s: np.ndarray) -> np.ndarray:
     """Hold time of each sample (s): ``t_{k+1} - t_k``, the last repeating the one before."""
     dt = np.diff(time_s)
@@ -120,9 +131,13 @@ def simulate(
     check_temperatures(model, [float(temp.min()), float(temp.max())], extrapolate=extrapolate, what=test.source)
     check_coverage(ocv, z, temp, extrapolate=extrapolate, source=test.source)
     x0 = jnp.zeros(model.order) if x0 is None else jnp.asarray(x0, jnp.float64)
+    n = z.shape[0]
+    dt, cur, zz, tt = (_pad(a, edge) for a, edge in (
+        (sample_periods(test.time_s), 1.0), (test.current_a, 0.0), (z, z[-1]), (temp, temp[-1])))
     y, xs = _lpv_overvoltage_jit(
-        model, jnp.asarray(sample_periods(test.time_s)), jnp.asarray(test.current_a), jnp.asarray(z),
-        jnp.asarray(temp), x0, extrapolate=extrapolate,
+        model, jnp.asarray(dt), jnp.asarray(cur), jnp.asarray(zz), jnp.asarray(tt) if use_measured_temperature
+        else jnp.asarray(float(test.temperature_c)), x0, extrapolate=extrapolate,
     )
+    y, xs = y[:n], xs[:n]
     v = ocv(z, temp, extrapolate=extrapolate) + y
     return Simulation(test.time_s, v, y, xs, z, temp)
