@@ -164,7 +164,7 @@ def plett(args) -> None:
         fit = fit_campaign(campaign, max_order=args.plett_max_order, block_rows=args.block_rows)
     t_fit = time.perf_counter() - t0
     res = refine(fit.model, campaign.select(role="fit"), campaign.ocv, smooth_soc=args.smooth,
-                 smooth_temperature=args.smooth, max_steps=args.max_steps)
+                 smooth_temperature=args.smooth, max_steps=args.plett_max_steps)
     sub = {s.temperature_c: s for s in validate_campaign(fit.model, campaign)}
     ref = {s.temperature_c: s for s in validate_campaign(res.model, campaign)}
     print(f"== real A123 (Plett) dynamic tests: order votes {fit.order_votes} -> order {fit.order}; "
@@ -188,10 +188,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sections", default="synthetic,holdout,scipy,plett")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--block-rows", type=int, default=20)
+    ap.add_argument("--block-rows", type=int, default=40)
     ap.add_argument("--smooth", type=float, default=1e-3, help="smoothness weight (SoC and temperature)")
     ap.add_argument("--max-steps", type=int, default=100)
     ap.add_argument("--plett-max-order", type=int, default=4)
+    ap.add_argument("--plett-max-steps", type=int, default=40)
     a = ap.parse_args(argv)
     for name in a.sections.split(","):
         {"synthetic": synthetic, "holdout": holdout, "scipy": scipy_peer, "plett": plett}[name.strip()](a)

@@ -44,11 +44,13 @@ def main(argv=None) -> int:
     t_fit = time.perf_counter() - t0
     scores = validate_campaign(fit.model, campaign)
     grid = np.linspace(a.soc_lo, a.soc_hi, 81)
+    inner = (grid >= a.soc_lo + 0.05 - 1e-9) & (grid <= a.soc_hi - 0.05 + 1e-9)
 
     print(f"synthetic A123-like campaign, seed {a.seed}, noise {1e3 * a.noise:g} mV, order {a.order}, "
           f"block rows {fit.isothermal[0].subspace.block_rows}; "
           f"identification of {len(fit.isothermal)} temperatures took {t_fit:.2f} s\n")
-    hdr = ["T/degC", "tau true/s", "tau ident/s", "max tau err %", "max R0 err % (dis/chg)", "fit RMS/mV", "val RMS/mV"]
+    hdr = ["T/degC", "tau true/s", "tau ident/s", "max tau err %", "max R0 err % dis/chg",
+           f"same, SoC {a.soc_lo + 0.05:g}-{a.soc_hi - 0.05:g}", "fit RMS/mV", "val RMS/mV"]
     rows, ok = [], True
     for r in fit.isothermal:
         T = r.model.temperature_c
@@ -56,14 +58,16 @@ def main(argv=None) -> int:
         ec = equivalent_circuit(r.model, grid)
         tau_true = truth.tau_s[:, 0]
         tau_err = 100 * np.max(np.abs(ec.tau_s - tau_true) / tau_true)
-        e_dis = 100 * np.max(np.abs(ec.r0_ohm[1] - truth.r0_discharge_ohm) / truth.r0_discharge_ohm)
-        e_chg = 100 * np.max(np.abs(ec.r0_ohm[0] - truth.r0_charge_ohm) / truth.r0_charge_ohm)
+        rel_dis = np.abs(ec.r0_ohm[1] - truth.r0_discharge_ohm) / truth.r0_discharge_ohm
+        rel_chg = np.abs(ec.r0_ohm[0] - truth.r0_charge_ohm) / truth.r0_charge_ohm
+        e_dis, e_chg = 100 * rel_dis.max(), 100 * rel_chg.max()
+        i_dis, i_chg = 100 * rel_dis[inner].max(), 100 * rel_chg[inner].max()
         fit_rms = [s.rms_mv for s in scores if s.temperature_c == T and s.role == "fit"]
         val_rms = [s.rms_mv for s in scores if s.temperature_c == T and s.role == "validate"]
         ok &= tau_err < 5 and max(e_dis, e_chg) < 3 and all(v < 1.5e3 * a.noise for v in val_rms)
         rows.append([
             f"{T:g}", ", ".join(f"{x:.2f}" for x in tau_true), ", ".join(f"{x:.2f}" for x in ec.tau_s),
-            f"{tau_err:.2f}", f"{e_dis:.2f} / {e_chg:.2f}", ", ".join(f"{x:.3f}" for x in fit_rms),
+            f"{tau_err:.2f}", f"{e_dis:.2f} / {e_chg:.2f}", f"{i_dis:.2f} / {i_chg:.2f}", ", ".join(f"{x:.3f}" for x in fit_rms),
             ", ".join(f"{x:.3f}" for x in val_rms) or "-",
         ])
     widths = [max(len(x[c]) for x in [hdr, *rows]) for c in range(len(hdr))]

@@ -38,17 +38,29 @@ def campaign_ocv(campaign: Campaign) -> OCVTable:
 def default_knots(tests: Sequence[Test], margin: float = 0.02) -> np.ndarray:
     """The paper's knots every 10 % SoC that every temperature's fit tests can identify.
 
-    A knot must lie below the highest SoC reached (by ``margin``); of the
+    A knot must lie below the highest SoC reached in *each* current direction
+    at every temperature (by ``margin``); of the
     knots at or below the lowest SoC only the highest is kept (below the data
     the others would be collinear with it).
     """
     from .data import soc
 
-    by_temp: dict[float, list[np.ndarray]] = {}
+    by_temp: dict[float, list[tuple[np.ndarray, np.ndarray]]] = {}
     for t in tests:
-        by_temp.setdefault(t.temperature_c, []).append(soc(t))
-    lo = max(min(float(z.min()) for z in zs) for zs in by_temp.values())
-    hi = min(max(float(z.max()) for z in zs) for zs in by_temp.values())
+        by_temp.setdefault(t.temperature_c, []).append((soc(t), t.current_a))
+    # the SoC range in which *both* directions were exercised, at every temperature
+    ranges = []
+    for pairs in by_temp.values():
+        for sign in (1.0, -1.0):
+            zs = np.concatenate([z[np.sign(i) == sign] for z, i in pairs])
+            if zs.size == 0:
+                raise LpvjaxError(
+                    f"the fit tests at {next(k for k, v in by_temp.items() if v is pairs):g} degC never "
+                    f"{'discharge' if sign > 0 else 'charge'}; the direction-split model needs both."
+                )
+            ranges.append((float(zs.min()), float(zs.max())))
+    lo = max(r[0] for r in ranges)
+    hi = min(r[1] for r in ranges)
     knots = np.array([k for k in DEFAULT_KNOTS if k < hi - margin])
     under = knots[knots <= lo + 1e-9]
     knots = knots[knots >= (under.max() if under.size else -np.inf)]
@@ -58,6 +70,11 @@ def default_knots(tests: Sequence[Test], margin: float = 0.02) -> np.ndarray:
             "default knot; pass soc_knots explicitly."
         )
     return knots
+
+
+def _is_rc(model) -> bool:
+    lam = np.real(model.eigenvalues)
+    return model.form == "diagonal" and bool(np.all((lam > 0) & (lam < 1)))
 
 
 class CampaignFit(eqx.Module):
@@ -85,7 +102,9 @@ def fit_campaign(
     With ``order=None`` each temperature picks its order from its singular
     values; the most frequent choice (the lower on a tie) becomes the common
     order and the temperatures that chose otherwise are identified again
-    with it.  ``soc_knots`` default to every 10 % inside the SoC range that
+    with it.  Where that order gives no RC reading at some temperature
+    (complex, non-positive or unstable eigenvalues, as the paper met), the
+    order is lowered step by step, and each step is reported.  ``soc_knots`` default to every 10 % inside the SoC range that
     all temperatures cover.
     """
     ocv = campaign_ocv(campaign)
@@ -103,16 +122,38 @@ def fit_campaign(
             max_order=max_order, block_rows=block_rows, method=method, period_s=period_s,
         )
     votes = tuple((temp, results[temp].model.order) for temp in temps)
+
+    def identify_all(o: int) -> dict[float, IsothermalResult]:
+        out = {}
+        for temp in temps:
+            if temp in results and results[temp].model.order == o:
+                out[temp] = results[temp]
+                continue
+            say(f"identifying {temp:g} degC with the common order {o} ...")
+            out[temp] = identify_isothermal(
+                campaign.select(role="fit", temperature_c=temp), ocv, knots, order=o,
+                max_order=max_order, block_rows=block_rows, method=method, period_s=period_s,
+            )
+        return out
+
     if order is None:
         counts = Counter(o for _, o in votes)
         common = min(counts, key=lambda o: (-counts[o], o))
-        for temp, o in votes:
-            if o != common:
-                say(f"re-identifying {temp:g} degC with the common order {common} (it chose {o}) ...")
-                results[temp] = identify_isothermal(
-                    campaign.select(role="fit", temperature_c=temp), ocv, knots, order=common,
-                    max_order=max_order, block_rows=block_rows, method=method, period_s=period_s,
-                )
+        # the LPV model needs the RC standard form at every temperature: lower the order until it holds
+        while True:
+            try:
+                results = identify_all(common)
+            except LpvjaxError as e:
+                bad = str(e)
+            else:
+                bad = next((f"{t:g} degC: {r.model.form} form, eigenvalues {np.round(r.model.eigenvalues, 6).tolist()}"
+                            for t, r in results.items() if not _is_rc(r.model)), "")
+            if not bad:
+                break
+            if common == 1:
+                raise LpvjaxError(f"no order gives an RC model at every temperature ({bad}); check the data.")
+            say(f"order {common} has no RC reading at {bad}; trying order {common - 1}")
+            common -= 1
     else:
         common = order
     iso = tuple(results[t] for t in temps)

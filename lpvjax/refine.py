@@ -291,7 +291,7 @@ def refine(
     weights: Sequence[float] | None = None,
     smooth_soc: float = 1e-3,
     smooth_temperature: float = 1e-3,
-    fit_initial_state: bool = True,
+    fit_initial_state: bool = False,
     max_steps: int = 100,
     rtol: float = 1e-4,
     atol: float = 1e-6,
@@ -312,7 +312,11 @@ def refine(
             small defaults barely bias the fit; they remove the flat directions
             (parameters the data do not determine) in which LM otherwise creeps
             without meeting its tolerance.
-        fit_initial_state: also fit each test's initial branch voltages.
+        fit_initial_state: also fit each test's initial branch voltages.  Off by
+            default: campaign tests start after a long rest (zero branch
+            voltages), which is also how they are validated; a free initial
+            state there lets a very slow branch absorb offsets (hysteresis, OCV
+            error) that a zero-state simulation then shows.
         max_steps: LM step budget.
         rtol, atol: optimistix convergence tolerances.
         extrapolate: allow test temperatures outside the model's grid.

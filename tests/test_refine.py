@@ -80,7 +80,7 @@ def test_refine_recovers_known_model():
     tests = _tests(truth, [0.0, 30.0])
     start = _perturbed(truth)
     before = [np.asarray(x).copy() for x in (start.log_tau, start.r_coef)]
-    res = refine(start, tests, OCV, max_steps=60)
+    res = refine(start, tests, OCV, max_steps=60, fit_initial_state=True)
     assert res.status == "converged", res.status
     # the input model is untouched
     np.testing.assert_array_equal(np.asarray(start.log_tau), before[0])
