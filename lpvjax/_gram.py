@@ -19,9 +19,11 @@ Structure used (no Hankel, O(r^2 + r * chunk) memory, ``r = b d``):
    Toeplitz matrix of the first block row plus diagonal cumulative sums of the
    ``(b-1) x (b-1)`` block matrix of head/tail outer products.
 
-The record is fed in fixed-size *segments* (host slices, zero padded), so the jitted kernels
-are compiled once per segment shape, not once per record length, and device memory does not
-grow with ``N``.  All quantities are in the units of the data (no scaling here).
+The record is fed in fixed-size *segments* (host slices, the last one zero padded) of fixed-size
+*chunks*.  Segment and chunk lengths depend only on ``b`` and the module constants below, never
+on ``N``; how much of a segment is real is a traced (dynamic) count, so every kernel compiles
+once per ``(m, l, b, order)`` and a record of another length reuses the compiled code.  Device
+memory does not grow with ``N``.  All quantities are in the units of the data (no scaling here).
 """
 
 from __future__ import annotations
@@ -36,29 +38,32 @@ from jax import lax
 from . import _x64 as _x64  # noqa: F401
 
 
-# Segment length (samples) fed to one jitted call, and blocks per GEMM chunk.  Module-level so
-# tests can shrink them to exercise the multi-segment / multi-chunk paths on small data.
-SEG_SAMPLES = 1 << 16
-CHUNK_BLOCKS = 512
+# Segment length (samples) fed to one jitted call and chunk sizes inside it.  None of the sizes
+# depends on the record length (so a new N never recompiles); the tail of a record is padded
+# to a whole segment on the host and the kernels stop after the last chunk holding data.
+# Module-level so tests can shrink them to exercise the multi-segment / multi-chunk paths.
+SEG_SAMPLES = 1 << 15
+CHUNK_SAMPLES = 5120  # target samples per GEMM chunk of the lagged products ...
+CHUNK_BLOCKS = 512  # ... and at most this many blocks of ``b`` samples per chunk
 LS_SUB = 32  # sub-block length of the two-level simulation-regressor kernel
 LS_SUBS = 32  # sub-blocks per chunk (chunk = LS_SUB * LS_SUBS samples)
 QR_CHUNK = 256  # Hankel columns per QR update in the fallback path
 
 
-def _next_pow2(x: int) -> int:
-    return 1 << max(0, int(x - 1).bit_length())
+def seg_plan(chunk: int) -> int:
+    """Segment length: the largest multiple of ``chunk`` in ``SEG_SAMPLES`` (at least one chunk)."""
+    chunk = max(1, int(chunk))
+    return max(chunk, SEG_SAMPLES // chunk * chunk)
 
 
-def gram_plan(n_samples: int, b: int) -> tuple[int, int]:
-    """Blocks per segment buffer ``nbk`` and blocks per chunk ``cs`` for ``n_samples``."""
-    cs_max = max(1, CHUNK_BLOCKS)
-    nbk_max = max(cs_max, (SEG_SAMPLES // b) // cs_max * cs_max)
-    need = -(-n_samples // b)
-    if need >= nbk_max:
-        nbk = nbk_max
-    else:
-        nbk = min(_next_pow2(need), nbk_max)
-    cs = min(cs_max, nbk)
+def gram_plan(b: int) -> tuple[int, int]:
+    """Blocks per segment buffer ``nbk`` and blocks per chunk ``cs`` (independent of ``N``).
+
+    ``cs * b ~ CHUNK_SAMPLES``: long enough that the per-chunk ``(2, r, r)`` accumulator update
+    is small next to the GEMMs, short enough that the zero padding of the last chunk costs little.
+    """
+    cs = max(1, min(CHUNK_BLOCKS, CHUNK_SAMPLES // b))
+    nbk = seg_plan(cs * b) // b
     assert nbk % cs == 0
     return nbk, cs
 
@@ -95,7 +100,7 @@ def stream(step, carry, arrays, seg_len: int, overlap: int, n: int):
     for bufs, nv in segments(arrays, seg_len, overlap, n):
         if prev is not None:
             jax.block_until_ready(prev)
-        dev = [jnp.asarray(buf) for buf in bufs]
+        dev = [jax.device_put(buf) for buf in bufs]  # a transfer, no per-shape compile
         carry = step(carry, dev, nv)
         prev = carry
         del dev
@@ -148,12 +153,14 @@ def _lagged_products(p0, p1, b: int, d: int):
 
 
 @partial(jax.jit, static_argnames=("b",))
-def experiment_gram(acc, head, tail, *, b: int):
-    """Exact Gram ``H H^T`` of one experiment (interleaved order) and its lag-0 product.
+def experiment_gram(acc, head, tail, g_in, *, b: int):
+    """Exact Gram ``H H^T`` of one experiment (interleaved order), added to ``g_in``, and its
+    lag-0 product.
 
     ``acc`` = stacked ``(P0, P1)`` over the whole record, ``head = w[0:b-1]``,
-    ``tail = w[N-b+1:N]`` (``(b-1, d)`` each).  Returns ``(G, L0)`` with ``G`` of shape
-    ``(b d, b d)`` and ``L0 = sum_{t<N} w[t] w[t]^T`` (``d x d``, whole record).
+    ``tail = w[N-b+1:N]`` (``(b-1, d)`` each), ``g_in`` the Gram of earlier experiments (zero
+    for the first).  Returns ``(g_in + G, L0)`` with ``G`` of shape ``(b d, b d)`` and
+    ``L0 = sum_{t<N} w[t] w[t]^T`` (``d x d``, whole record).
     """
     d = head.shape[1]
     lag = _lagged_products(acc[0], acc[1], b, d)  # (b, d, d)
@@ -181,7 +188,7 @@ def experiment_gram(acc, head, tail, *, b: int):
 
     cum = lax.fori_loop(0, b - 1, shift_add, jnp.zeros((b, b, d, d), head.dtype))
     g = (toep + cum).transpose(0, 2, 1, 3).reshape(b * d, b * d)
-    return g, lag[0]
+    return g_in + g, lag[0]
 
 
 @partial(jax.jit, static_argnames=("b", "cq"))

@@ -34,7 +34,10 @@ Algorithm
    simulation.  (This replaces VODM's step 5 and SLICOT IB01BD's ``B, D`` step.)
 
 All sizes (block rows, channel counts, order, chunk lengths) are static under ``jit``; data are
-fed in fixed-size segments, so kernels compile once per shape and not once per record length.
+fed in fixed-size segments of fixed-size chunks whose lengths never depend on the number of
+samples (the last segment is zero padded; the count of valid samples is a traced value), so the
+kernels compile once per ``(m, l, block_rows, order)`` and experiments of other lengths reuse
+them (a campaign of records of different lengths compiles only for the first).
 """
 
 from __future__ import annotations
@@ -389,12 +392,18 @@ def _collinear_message(gp: np.ndarray, eig: np.ndarray, i: int, m: int) -> str:
 # --------------------------------------------------------------------------------------------
 
 
-def _experiment_gram_host(u: np.ndarray, y: np.ndarray, b: int):
-    """Raw Gram (interleaved order) and channel sums of squares of one experiment (jax arrays)."""
+def _experiment_gram_host(u: np.ndarray, y: np.ndarray, b: int, g_acc=None):
+    """``(g_acc + G, L0)``: raw Gram ``G`` (interleaved order) of one experiment added to
+    ``g_acc`` (zero if ``None``) and its lag-0 product ``L0`` (jax arrays).
+
+    Every jitted shape here depends on ``(m, l, b)`` only, never on the record length.
+    """
     n_e, m = u.shape
     l = y.shape[1]
     r = b * (m + l)
-    nbk, cs = _gram.gram_plan(n_e, b)
+    nbk, cs = _gram.gram_plan(b)
+    if g_acc is None:
+        g_acc = jnp.zeros((r, r))
 
     def step(acc, bufs, nv):
         n_blocks = -(-nv // b)  # ceil(nv / b) blocks hold data
@@ -403,16 +412,7 @@ def _experiment_gram_host(u: np.ndarray, y: np.ndarray, b: int):
     acc = _gram.stream(step, jnp.zeros((2, r, r)), [u, y], nbk * b, b, n_e)
     head = np.concatenate([u[: b - 1], y[: b - 1]], axis=1)
     tail = np.concatenate([u[n_e - b + 1:], y[n_e - b + 1:]], axis=1)
-    return _gram.experiment_gram(acc, head, tail, b=b)
-
-
-def _plan(n: int, seg_max: int, chunk_max: int) -> tuple[int, int]:
-    chunk_max = max(1, chunk_max)
-    seg_max = max(chunk_max, seg_max // chunk_max * chunk_max)
-    seg = seg_max if n >= seg_max else min(_gram._next_pow2(n), seg_max)
-    chunk = min(chunk_max, seg)
-    seg = -(-seg // chunk) * chunk
-    return seg, chunk
+    return _gram.experiment_gram(acc, head, tail, g_acc, b=b)
 
 
 def _qr_lfactor(us, ys, i: int, rms: np.ndarray, j_total: int) -> jax.Array:
@@ -421,19 +421,20 @@ def _qr_lfactor(us, ys, i: int, rms: np.ndarray, j_total: int) -> jax.Array:
     b = 2 * i
     r = b * (m + l)
     safe = np.where(rms > 0, rms, 1.0)
-    col_scale = jnp.asarray(np.tile(1.0 / safe, b))
-    perm = jnp.asarray(_perm_core(i, m, l))
+    col_scale = jax.device_put(np.tile(1.0 / safe, b))
+    perm = jax.device_put(_perm_core(i, m, l))
     rfac = jnp.zeros((r, r))
     for u, y in zip(us, ys):
         j_e = u.shape[0] - b + 1
-        seg, cq = _plan(j_e, _gram.SEG_SAMPLES, _gram.QR_CHUNK)
+        cq = max(1, _gram.QR_CHUNK)
+        seg = _gram.seg_plan(cq)  # fixed shapes: a new record length does not recompile
         rfac = _gram.stream(
             lambda rf, bufs, nv: _gram.qr_segment(rf, *bufs, nv, col_scale, perm, b=b, cq=cq),
             rfac, [u, y], seg, b, j_e)
     rf = np.asarray(rfac)
     sgn = np.sign(np.diag(rf))
     sgn[sgn == 0] = 1.0
-    return jnp.asarray((rf * sgn[:, None]).T / math.sqrt(j_total))
+    return jax.device_put((rf * sgn[:, None]).T / math.sqrt(j_total))
 
 
 #: The Lyapunov shortcut for the regressor Gram loses ~eps / min|1 - lambda_i lambda_j| relative
@@ -447,9 +448,8 @@ def _ls_normal(u, y, lag0, aj, cj, lyap: bool) -> np.ndarray:
     l = y.shape[1]
     n = aj.shape[0]
     p = n * m + l * m + n
-    seg, chunk = _plan(n_e, _gram.SEG_SAMPLES, _gram.LS_SUB * _gram.LS_SUBS)
-    c2 = min(_gram.LS_SUB, chunk)
-    q = chunk // c2
+    c2, q = max(1, _gram.LS_SUB), max(1, _gram.LS_SUBS)
+    seg = _gram.seg_plan(c2 * q)  # fixed shapes: a new record length does not recompile
     x = jnp.concatenate([jnp.zeros((m * l, n)), cj], axis=0)
     if lyap:
         carry = (x, jnp.zeros((l, m * n + n, m + 1)), jnp.zeros((l, m * n + n)))
@@ -477,8 +477,9 @@ def _fit_bdx0(us, ys, lag0s, a: np.ndarray, c: np.ndarray, lyap: bool | None = N
     if lyap is None:
         lam = np.linalg.eigvals(a)
         lyap = bool(np.min(np.abs(1.0 - np.outer(lam, lam))) > _LYAP_MARGIN)
-    aj, cj = jnp.asarray(a), jnp.asarray(c)
-    accs = [_ls_normal(u, y, jnp.asarray(l0), aj, cj, lyap) for u, y, l0 in zip(us, ys, lag0s)]
+    # jax.device_put, not jnp.asarray: a plain transfer compiles nothing
+    aj, cj = jax.device_put(a), jax.device_put(c)
+    accs = [_ls_normal(u, y, jax.device_put(l0), aj, cj, lyap) for u, y, l0 in zip(us, ys, lag0s)]
     if not all(np.isfinite(acc).all() for acc in accs):
         raise SubspaceError(
             "non-finite values appeared while simulating the regressors for B, D and x0: the "
@@ -573,7 +574,9 @@ def block_hankel_gram(inputs: Data, outputs: Data, block_rows: int) -> np.ndarra
                 f"experiment {e} has {u.shape[0]} samples, fewer than 2 * block_rows = {b}"
             )
     with single_thread_lapack():
-        g = sum(_experiment_gram_host(u, y, b)[0] for u, y in zip(us, ys))
+        g = None
+        for u, y in zip(us, ys):
+            g = _experiment_gram_host(u, y, b, g)[0]
     perm = _perm_slicot(b, m, l)
     return np.asarray(g)[np.ix_(perm, perm)]
 
@@ -647,8 +650,12 @@ def _identify(inputs, outputs, order, block_rows, method, order_rule, threshold,
     j_total = _columns(lengths, i)
 
     # ---- stage 1: Gram, factor, projection, SVD (jitted per shape) ----------------------------
-    grams = [_experiment_gram_host(u, y, b) for u, y in zip(us, ys)]
-    lag0s = [np.asarray(l0) for _, l0 in grams]
+    # the Grams are summed inside the jitted kernel, so no eager op (and no compile) depends on
+    # the number of experiments
+    g_sum, lag0s = None, []
+    for u, y in zip(us, ys):
+        g_sum, l0 = _experiment_gram_host(u, y, b, g_sum)
+        lag0s.append(np.asarray(l0))
     sumsqs = [np.diag(l0).copy() for l0 in lag0s]
     if not all(np.isfinite(s).all() for s in sumsqs):
         msg = _locate_nonfinite(us, ys, seq)
@@ -659,9 +666,8 @@ def _identify(inputs, outputs, order, block_rows, method, order_rule, threshold,
                 "rescale the data (e.g. to SI units of order 1)"
             )
         raise SubspaceError(msg)
-    g_sum = sum(g for g, _ in grams)
     sumsq = sum(sumsqs)
-    gp, lfac, pe, rms = _factor(g_sum, jnp.asarray(sumsq), n_total, j_total, b=b, m=m, l=l)
+    gp, lfac, pe, rms = _factor(g_sum, sumsq, n_total, j_total, b=b, m=m, l=l)
     rms_np = np.asarray(rms)
     zero = np.nonzero(rms_np == 0)[0]
     if zero.size:
@@ -741,12 +747,13 @@ def _identify(inputs, outputs, order, block_rows, method, order_rule, threshold,
             "(unobservable A, C or an input that is zero in practice); try another order"
         )
     return SubspaceResult(
-        A=jnp.asarray(a_np),
-        B=jnp.asarray(b_np),
-        C=jnp.asarray(c_np),
-        D=jnp.asarray(d_np),
-        x0=jnp.asarray(x0),
-        singular_values=jnp.asarray(sv_np),
+        # device_put: no per-shape compile (x0's shape depends on the number of experiments)
+        A=jax.device_put(a_np),
+        B=jax.device_put(b_np),
+        C=jax.device_put(c_np),
+        D=jax.device_put(d_np),
+        x0=jax.device_put(x0),
+        singular_values=jax.device_put(sv_np),
         order=int(order),
         block_rows=i,
         method=mth,

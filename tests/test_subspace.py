@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -367,8 +368,103 @@ def test_no_recompilation_for_same_shape(small_data):
            S._factor, S._project_svd, S._ac]
     sizes = [f._cache_size() for f in fns]
     identify(u * 2.0, y + 1.0, order=2, block_rows=4)
-    identify(u[:480], y[:480], order=2, block_rows=4)  # same segment bucket
+    identify(u[:480], y[:480], order=2, block_rows=4)
     assert [f._cache_size() for f in fns] == sizes
+
+
+class CompileCounter:
+    """Names of all XLA backend compilations (jitted stages *and* eager ops) while active."""
+
+    EVENT = "/jax/core/compile/backend_compile_duration"
+
+    def __enter__(self):
+        import jax
+
+        self.names = []
+        jax.monitoring.register_event_duration_secs_listener(self._record)
+        return self
+
+    def _record(self, event, duration, **kwargs):
+        if event == self.EVENT:
+            self.names.append(kwargs.get("fun_name", "?"))
+
+    def __exit__(self, *exc):
+        import jax
+
+        jax.monitoring.unregister_event_duration_listener(self._record)
+        return False
+
+
+def test_compile_counter_sees_compilations():
+    """Guard: if JAX renamed the event, the no-recompilation test below would pass vacuously."""
+    import jax
+
+    with CompileCounter() as cc:
+        jax.jit(lambda x: x * 3.0 + 1.0)(np.zeros(7))
+    assert len(cc.names) >= 1
+
+
+def _records(lengths, seed, noise=0.05):
+    """Noisy records of a 2-state, 2-input, 1-output system, one per length."""
+    a, b, c, d = make_system([0.8, 0.5], m=2, l=1, seed=seed)
+    rng = np.random.default_rng(seed + 1)
+    us = [rng.standard_normal((n, 2)) for n in lengths]
+    ys = [simulate(a, b, c, d, u, x0=rng.standard_normal(2))
+          + noise * rng.standard_normal((len(u), 1)) for u in us]
+    return us, ys
+
+
+@pytest.mark.parametrize("path", ["default", "small_segments", "direct_ls", "qr_fallback"])
+def test_no_recompilation_for_new_record_length(path, monkeypatch):
+    """A record of another length (or several of them) reuses every compiled kernel.
+
+    The lengths cross powers of two and segment boundaries (the old bucketed plan recompiled
+    there); ``small_segments`` makes them span several segments with a padded tail.
+    """
+    if path in ("small_segments", "direct_ls"):
+        monkeypatch.setattr(_gram, "SEG_SAMPLES", 256)
+        monkeypatch.setattr(_gram, "CHUNK_BLOCKS", 4)
+        monkeypatch.setattr(_gram, "LS_SUB", 8)
+        monkeypatch.setattr(_gram, "LS_SUBS", 4)
+    if path == "direct_ls":
+        monkeypatch.setattr(S, "_LYAP_MARGIN", 2.0)  # |1 - lam_i lam_j| < 2: direct kernel
+    if path == "qr_fallback":
+        monkeypatch.setattr(_gram, "QR_CHUNK", 64)
+        factor = S._factor
+
+        # force the chunked-QR fallback (noise-free data fail Cholesky only by rounding luck)
+        def failed_cholesky(*args, **kwargs):
+            gp, lfac, pe, rms = factor(*args, **kwargs)
+            return gp, np.full(lfac.shape, np.nan), pe, rms
+
+        monkeypatch.setattr(S, "_factor", failed_cholesky)
+    spied = {"direct_ls": "ls_segment", "qr_fallback": "qr_segment"}.get(path)
+    n_spied = []
+    if spied is not None:  # make sure the path under test is really taken
+        kernel = getattr(_gram, spied)
+
+        def spy(*args, **kwargs):
+            n_spied.append(1)
+            return kernel(*args, **kwargs)
+
+        monkeypatch.setattr(_gram, spied, spy)
+    calls = [[500], [1100], [300, 2100], [777]]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", SubspaceWarning)
+        for k, lengths in enumerate(calls):
+            us, ys = _records(lengths, seed=60 + k)
+            with CompileCounter() as cc:
+                res = identify(us if len(us) > 1 else us[0], ys if len(ys) > 1 else ys[0],
+                               order=2, block_rows=4)
+            ev = np.sort(np.linalg.eigvals(np.asarray(res.A)).real)
+            assert np.max(np.abs(ev - np.array([0.5, 0.8]))) < 0.05
+            assert res.x0.shape == (len(lengths), 2)
+            if k == 0:
+                continue  # warm-up: compiles whatever earlier tests did not
+            assert cc.names == [], f"N={lengths} recompiled: {cc.names}"
+    fallback = [w for w in caught if issubclass(w.category, SubspaceWarning)]
+    assert len(fallback) == (len(calls) if path == "qr_fallback" else 0)
+    assert (len(n_spied) > 0) == (spied is not None)
 
 
 # ---------------------------------------------------------------------------------------------
