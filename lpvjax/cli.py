@@ -78,6 +78,7 @@ def cmd_fit(args) -> int:
         block_rows=args.block_rows,
         method=args.method,
         period_s=args.period,
+        order_rule=args.order_rule,
         progress=_say,
     )
     _print_fit(fit)
@@ -120,7 +121,10 @@ def _refine_step(model, campaign, max_steps: int):
 
 
 def _progress_line(step: int, cost: float) -> None:
-    print(f"\r  step {step:3d}  cost {cost:.6g}", end="", file=sys.stderr, flush=True)
+    if step == 0:  # nothing evaluated yet
+        return
+    end = "" if sys.stderr.isatty() else "\n"
+    print(f"\r  step {step:3d}  cost {cost:.6g}", end=end, file=sys.stderr, flush=True)
 
 
 def cmd_validate(args) -> int:
@@ -163,7 +167,7 @@ def cmd_demo(args) -> int:
     t0 = time.perf_counter()
     fit = fit_campaign(campaign, order=args.order, progress=_say)
     stages.append(("subspace identification, all temperatures", time.perf_counter() - t0))
-    print("\norder chosen per temperature (largest singular-value gap): "
+    print("\norder chosen per temperature (singular values above the noise floor): "
           + ", ".join(f"{t:g}: {o}" for t, o in fit.order_votes) + f" -> common order {fit.order}")
     _print_fit(fit)
     save_model(fit.model, out / "model_subspace.json", {"kind": "subspace"})
@@ -225,6 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--order", type=int, help="model order (number of RC branches)")
     g.add_argument("--max-order", type=int, default=6, help="largest order the singular-value gap may choose")
     f.add_argument("--soc-knots", type=_knots, default=None, help="comma-separated SoC knots (default: every 10%%)")
+    f.add_argument("--order-rule", choices=("noise-floor", "gap", "threshold"), default="noise-floor",
+                   help="how --max-order picks the order from the singular values (default noise-floor)")
     f.add_argument("--period", type=float, default=1.0, help="identification sampling period in s (default 1)")
     f.add_argument("--block-rows", type=int, default=40, help="subspace block rows i (default 40)")
     f.add_argument("--method", choices=("n4sid", "moesp"), default="n4sid")

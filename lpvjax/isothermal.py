@@ -226,6 +226,7 @@ def identify_isothermal(
     block_rows: int = DEFAULT_BLOCK_ROWS,
     method: str = "n4sid",
     period_s: float | None = 1.0,
+    order_rule: str = "noise-floor",
     check: bool = True,
 ) -> IsothermalResult:
     """Identify the isothermal LPV model of ``tests`` (all at one soak temperature).
@@ -234,8 +235,10 @@ def identify_isothermal(
         tests: fit tests at one temperature (identified together).
         ocv: the OCV table used to form the over-voltage.
         soc_knots: spline knots (SoC fractions, strictly inside the range covered).
-        order: model order; ``None`` chooses it from the largest gap of the
-            singular values up to ``max_order``.
+        order: model order; ``None`` chooses it from the singular values up to
+            ``max_order`` with ``order_rule`` (default ``"noise-floor"``: the
+            values standing clear of the flat noise floor; ``"gap"``: the largest
+            log gap; see :func:`lpvjax.subspace.choose_order`).
         block_rows: subspace block rows ``i`` (the horizon, in samples, over which the
             dynamics are seen; default :data:`DEFAULT_BLOCK_ROWS`).
         method: ``"n4sid"`` (robust combined, Van Overschee & De Moor) or ``"moesp"``.
@@ -275,6 +278,7 @@ def identify_isothermal(
         block_rows=block_rows,
         method=method,
         max_order=max_order,
+        order_rule=order_rule,
     )
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

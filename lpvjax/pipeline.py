@@ -95,6 +95,7 @@ def fit_campaign(
     block_rows: int = DEFAULT_BLOCK_ROWS,
     method: str = "n4sid",
     period_s: float | None = 1.0,
+    order_rule: str = "noise-floor",
     progress: Callable[[str], None] | None = None,
 ) -> CampaignFit:
     """Identify every temperature of ``campaign`` and interpolate into one LPV model.
@@ -119,7 +120,7 @@ def fit_campaign(
         say(f"identifying {temp:g} degC ...")
         results[temp] = identify_isothermal(
             campaign.select(role="fit", temperature_c=temp), ocv, knots, order=order,
-            max_order=max_order, block_rows=block_rows, method=method, period_s=period_s,
+            max_order=max_order, block_rows=block_rows, method=method, period_s=period_s, order_rule=order_rule,
         )
     votes = tuple((temp, results[temp].model.order) for temp in temps)
 

@@ -519,7 +519,7 @@ def _fit_bdx0(us, ys, lag0s, a: np.ndarray, c: np.ndarray, lyap: bool | None = N
 
 def choose_order(
     singular_values,
-    rule: Literal["gap", "threshold"] = "gap",
+    rule: Literal["gap", "threshold", "noise-floor"] = "gap",
     threshold: float = 1e-3,
     max_order: int | None = None,
 ) -> int:
@@ -528,6 +528,10 @@ def choose_order(
     ``rule="gap"``: the ``n <= max_order`` with the largest drop ``log(s[n-1] / s[n])``.
     ``rule="threshold"``: the number of normalised values ``s / s[0]`` above ``threshold``
     (clipped to ``[1, max_order]``).  ``max_order`` defaults to ``len(s) - 1``.
+    ``rule="noise-floor"``: the number of ``s[:max_order]`` above ``threshold`` times the
+    noise floor, the median of the values beyond ``max_order`` (which white noise makes
+    flat); ``threshold`` below 1.5 is replaced by 2.  Unlike the largest gap it does not
+    stop at the first, dominant value when a weaker mode still stands clear of the noise.
     """
     s = np.asarray(singular_values, dtype=np.float64).ravel()
     if s.size < 2:
@@ -554,7 +558,13 @@ def choose_order(
             raise SubspaceError(f"threshold={threshold} is invalid: it must be > 0 (e.g. 1e-3)")
         k = int(np.sum(s / s[0] > threshold))
         return int(min(max(k, 1), kmax))
-    raise SubspaceError(f"order_rule/rule={rule!r} is not known: use 'gap' or 'threshold'")
+    if rule == "noise-floor":
+        tail = s[kmax + 1 :] if s.size - (kmax + 1) >= 3 else s[-max(3, s.size // 3) :]
+        floor = float(np.median(tail))
+        factor = threshold if threshold >= 1.5 else 2.0
+        k = int(np.sum(s[:kmax] > factor * floor))
+        return int(min(max(k, 1), kmax))
+    raise SubspaceError(f"order_rule/rule={rule!r} is not known: use 'gap', 'threshold' or 'noise-floor'")
 
 
 def block_hankel_gram(inputs: Data, outputs: Data, block_rows: int) -> np.ndarray:
@@ -587,7 +597,7 @@ def identify(
     order: int | None = None,
     block_rows: int = 10,
     method: Literal["n4sid", "moesp"] = "n4sid",
-    order_rule: Literal["gap", "threshold"] = "gap",
+    order_rule: Literal["gap", "threshold", "noise-floor"] = "gap",
     threshold: float = 1e-3,
     max_order: int | None = None,
 ) -> SubspaceResult:
@@ -633,8 +643,8 @@ def _identify(inputs, outputs, order, block_rows, method, order_rule, threshold,
     seq = isinstance(inputs, (list, tuple))
     i = _check_block_rows(block_rows)
     mth = _check_method(method)
-    if order_rule not in ("gap", "threshold"):
-        raise SubspaceError(f"order_rule={order_rule!r} is not known: use 'gap' or 'threshold'")
+    if order_rule not in ("gap", "threshold", "noise-floor"):
+        raise SubspaceError(f"order_rule={order_rule!r} is not known: use 'gap', 'threshold' or 'noise-floor'")
     m, l = us[0].shape[1], ys[0].shape[1]
     if order is not None:
         order = _check_order(order, i, l)

@@ -591,3 +591,14 @@ def test_accepts_jax_and_1d_arrays_and_is_a_pytree(small_data):
     # over-fitting this noisy 2-state record with 3 states gives an unstable spurious pole
     with pytest.raises(SubspaceError, match="unstable .*spectral radius"):
         identify(u, y, order=3, block_rows=4)
+
+
+def test_noise_floor_order_rule():
+    # a dominant first value, a weaker but clear second mode, then a flat noise floor
+    sv = np.array([1.0, 0.1, 0.031, 0.0309, 0.0305, 0.030, 0.0299, 0.0297, 0.0296, 0.0295])
+    assert choose_order(sv, rule="gap", max_order=4) == 1  # the largest gap stops at the first value
+    assert choose_order(sv, rule="noise-floor", max_order=4) == 2
+    assert choose_order(sv * 7.0, rule="noise-floor", max_order=4) == 2  # scale-free
+    flat = np.full(10, 0.5)
+    flat[0] = 1.0
+    assert choose_order(flat, rule="noise-floor", max_order=4) == 1
