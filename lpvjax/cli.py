@@ -259,8 +259,9 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         with warnings.catch_warnings():
-            if not args.debug:
-                warnings.simplefilter("default")
+            warnings.simplefilter("default")
+            if not args.debug:  # one line per warning, without the source line
+                warnings.showwarning = lambda msg, cat, *a, **k: _say(f"lpvjax: warning: {msg}")
             return int(args.func(args))
     except (LpvjaxError, FileNotFoundError) as e:
         if args.debug:
