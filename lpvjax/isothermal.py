@@ -271,15 +271,24 @@ def identify_isothermal(
             current_a=np.concatenate([p.test.current_a for p in data]),
             z=np.concatenate([p.z for p in data]),
         )
-    res = subspace.identify(
-        [p.mu for p in data],
-        [p.y[:, None] for p in data],
-        order=order,
-        block_rows=block_rows,
-        method=method,
-        max_order=max_order,
-        order_rule=order_rule,
-    )
+    us, ys = [p.mu for p in data], [p.y[:, None] for p in data]
+    kw = dict(block_rows=block_rows, method=method)
+    if order is None:
+        # singular values first, order on the host; an order whose A comes out too unstable to
+        # fit B and D is lowered (reported in the notes), as the paper also met
+        sv = subspace.identify(us, ys, order=1, **kw).singular_values
+        order = subspace.choose_order(sv, rule=order_rule, max_order=max_order)
+        while True:
+            try:
+                res = subspace.identify(us, ys, order=order, **kw)
+                break
+            except subspace.UnstableModelError as e:
+                if order == 1:
+                    raise
+                warnings.warn(f"{temps[0]:g} degC: order {order}: {e}; trying order {order - 1}", stacklevel=2)
+                order -= 1
+    else:
+        res = subspace.identify(us, ys, order=order, max_order=max_order, **kw)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         sf = to_standard_form(res.A, res.B, res.C, res.D)

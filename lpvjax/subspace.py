@@ -61,6 +61,7 @@ from . import _x64 as _x64  # noqa: F401
 
 __all__ = [
     "SubspaceError",
+    "UnstableModelError",
     "SubspaceWarning",
     "SubspaceResult",
     "identify",
@@ -79,6 +80,10 @@ _RCOND_WP = 1e-10
 
 class SubspaceError(LpvjaxError):
     """Bad input to, or numerical failure of, subspace identification (message says the fix)."""
+
+
+class UnstableModelError(SubspaceError):
+    """The identified ``A`` is too unstable to fit ``B``, ``D`` and ``x0`` by simulation."""
 
 
 class SubspaceWarning(UserWarning):
@@ -739,7 +744,7 @@ def _identify(inputs, outputs, order, block_rows, method, order_rule, threshold,
     if rho > 1.0:
         growth = max(lengths) * math.log(rho)
         if growth > 30.0:
-            raise SubspaceError(
+            raise UnstableModelError(
                 f"the identified A is unstable (spectral radius {rho:.6g}); open-loop "
                 f"simulation over {max(lengths)} samples would grow by e^{growth:.0f}, so B, D "
                 "and x0 cannot be fitted by simulation. Try another order, more block_rows, or "
