@@ -12,7 +12,9 @@ Sections (each prints a table):
 3. ``scipy``: ``scipy.optimize.least_squares`` (method ``trf``, the same
    residual function and the same forward-mode Jacobian) from the same start,
    time and final cost side by side with optimistix in one run.
-4. ``plett``: real A123 data (../shared/data/plett_a123, skipped when absent):
+4. ``speed``: 7 temperatures x 2e4 samples of drive-cycle data, refinement
+   compile+run time and peak memory (target: under 60 s on 2 cores).
+5. ``plett``: real A123 data (../shared/data/plett_a123, skipped when absent):
    RMS per temperature over SoC 5-95 % and the whole test for the subspace
    and the refined model, beside Plett's ESC model without hysteresis
    (NOTICE.md of that folder).
@@ -151,6 +153,30 @@ def scipy_peer(args) -> None:
     print(f"time ratio scipy / optimistix: {t_sp / res.seconds:.2f}\n")
 
 
+def speed(args) -> None:
+    """7 temperatures x 2e4 samples (drive-cycle tests), ~300+ parameters: compile + run time, memory."""
+    from lpvjax.data import make_test
+    from lpvjax.synthetic import drive_cycle_profile, simulate_cell
+
+    temps = (-5.0, 0.0, 5.0, 15.0, 25.0, 35.0, 45.0)
+    params = a123_like_params(temps)
+    tests = []
+    for k, temp in enumerate(temps):
+        t, i = drive_cycle_profile(params.capacity_ah, seed=100 + k, duration_s=20000 - 600)
+        v, _ = simulate_cell(params, t, i, temperature_c=temp, initial_soc=0.9, noise_std=1e-3, seed=k)
+        tests.append(make_test(t, i, v, temperature_c=temp, initial_soc=0.9, capacity_ah=params.capacity_ah,
+                               coulombic_efficiency=params.coulombic_efficiency, source=f"drive_{temp:g}C"))
+    campaign = make_campaign(seed=args.seed, noise_std=1e-3)
+    fit = fit_campaign(campaign, order=2, block_rows=args.block_rows)
+    rss0 = peak_rss_mb()
+    res = refine(fit.model, tests, campaign.ocv, max_steps=args.max_steps)
+    n_par = sum(np.size(x) for x in (res.model.log_tau, res.model.r_coef, res.model.r0_coef))
+    print(f"== speed: {len(tests)} tests x {tests[0].n_samples} samples, {n_par} parameters")
+    table([[res.status, str(res.n_steps), f"{res.seconds:.1f}", f"{peak_rss_mb():.0f}", f"{rss0:.0f}",
+            ", ".join(f"{x:.3f}" for x in res.rms_after_mv)]],
+          ["status", "steps", "compile+run/s", "peak RSS/MB", "RSS before/MB", "RMS after/mV (noise 1 mV)"])
+
+
 def plett(args) -> None:
     if not (PLETT / "campaign.json").is_file():
         print(f"== real A123 data: skipped ({PLETT} absent)\n")
@@ -186,7 +212,7 @@ def plett(args) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sections", default="synthetic,holdout,scipy,plett")
+    ap.add_argument("--sections", default="synthetic,holdout,scipy,speed,plett")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--block-rows", type=int, default=40)
     ap.add_argument("--smooth", type=float, default=1e-3, help="smoothness weight (SoC and temperature)")
@@ -195,7 +221,8 @@ def main(argv=None) -> int:
     ap.add_argument("--plett-max-steps", type=int, default=40)
     a = ap.parse_args(argv)
     for name in a.sections.split(","):
-        {"synthetic": synthetic, "holdout": holdout, "scipy": scipy_peer, "plett": plett}[name.strip()](a)
+        {"synthetic": synthetic, "holdout": holdout, "scipy": scipy_peer, "speed": speed,
+         "plett": plett}[name.strip()](a)
     return 0
 
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Speed / memory benchmark of ``lpvjax.subspace.identify`` against SLICOT and nfoursid.
 
-Problem: ``/work/shared/bench/subspace_problem.py`` (battery-like, LTI in the scheduling input
+Problem: ``../shared/bench/subspace_problem.py`` (battery-like, LTI in the scheduling input
 ``mu``: m = 20 inputs from 9 spline knots, l = 1 output, true order n = 2, eigenvalues 0.9 and
 0.99), block rows i = 10, for N = 1e4, 1e5, 1e6 by default.
 
@@ -45,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-PROBLEM = Path("/work/shared/bench/subspace_problem.py")
+PROBLEM = Path(__file__).resolve().parents[1].parent / "shared" / "bench" / "subspace_problem.py"
 TOOLS = ["lpvjax-n4sid", "lpvjax-n4sid-1t", "lpvjax-moesp", "slicot-N", "slicot-N-1t", "slicot-M",
          "slicot-M-1t", "nfoursid"]
 #: single-threaded XLA CPU (for a like-for-like comparison with single-threaded OpenBLAS)

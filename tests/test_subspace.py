@@ -21,7 +21,7 @@ from lpvjax.subspace import (
     identify,
 )
 
-PROBLEM = Path("/work/shared/bench/subspace_problem.py")
+PROBLEM = Path(__file__).resolve().parents[1].parent / "shared" / "bench" / "subspace_problem.py"
 
 
 # ---------------------------------------------------------------------------------------------
