@@ -162,7 +162,8 @@ def speed(args) -> None:
     params = a123_like_params(temps)
     tests = []
     for k, temp in enumerate(temps):
-        t, i = drive_cycle_profile(params.capacity_ah, seed=100 + k, duration_s=20000 - 600)
+        t, i = drive_cycle_profile(params.capacity_ah, seed=100 + k, duration_s=20000 - 600, peak_c_rate=1.0,
+                                   regen_c_rate=0.5)
         v, _ = simulate_cell(params, t, i, temperature_c=temp, initial_soc=0.9, noise_std=1e-3, seed=k)
         tests.append(make_test(t, i, v, temperature_c=temp, initial_soc=0.9, capacity_ah=params.capacity_ah,
                                coulombic_efficiency=params.coulombic_efficiency, source=f"drive_{temp:g}C"))
