@@ -190,7 +190,25 @@ def cmd_demo(args) -> int:
                 cell.append(f"{v[0]:.3f}" if v else "-")
         rows.append([f"{temp:g}", *cell])
     _print_table(rows, ["T/degC", "fit: subspace", "fit: refined", "validation: subspace", "validation: refined"])
-    print("\nnot yet in this version: discrepancy diagnosis and repair, figures.")
+
+    t0 = time.perf_counter()
+    from . import plots
+
+    ocv = campaign.ocv
+    show = next((t for t in campaign.select(role="validate", temperature_c=25.0)), campaign.tests[-1])
+    figures = {
+        "singular_values": plots.singular_values(fit),
+        "voltage_fit_refined": plots.voltage_fit(refined, show, ocv),
+        "r0_vs_soc_25C": plots.r0_vs_soc(refined, 25.0),
+        "r0_surface_discharge": plots.r0_surface(refined, 1),
+        "r0_surface_charge": plots.r0_surface(refined, 0),
+        "time_constants": plots.time_constants(refined),
+        "rms": plots.rms_table_figure(before, after),
+    }
+    paths = plots.save_all(figures, out / "figures")
+    stages.append(("figures", time.perf_counter() - t0))
+    print(f"\n{len(paths)} figures in {out / 'figures'}/: {', '.join(p.name for p in paths)}")
+    print("\nnot yet in this version: discrepancy diagnosis and repair.")
     print("\nstage timings:")
     for name, sec in stages:
         print(f"  {name:<48s} {sec:6.2f} s")
