@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .scheduling import spline_design
+
 Theta = tuple[Array, Array, Array, Array]
 
 
@@ -82,8 +84,6 @@ def _isothermal_response_jvp(primals, tangents):
 
 def node_basis(z: Array, current: Array, m_inv: Array, knots: Array) -> Float[Array, "N 2 s1"]:
     """``h_t``: hat functions of SoC on the nodes (knots and 1) times the direction one-hot."""
-    from .model import _basis
-
-    phi = _basis(z, knots) @ m_inv  # (N, s+1): R(z) = phi . node_values
+    phi = spline_design(z, knots) @ m_inv  # (N, s+1): R(z) = phi . node_values
     on_d = (current > 0).astype(phi.dtype)[:, None]
     return jnp.stack([phi * (1.0 - on_d), phi * on_d], axis=1)

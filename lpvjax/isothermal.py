@@ -19,7 +19,6 @@ import warnings
 from collections.abc import Sequence
 
 import equinox as eqx
-import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike
 
@@ -27,7 +26,7 @@ from . import subspace
 from .data import Test, median_period, overvoltage, resample, soc
 from .errors import LpvjaxError
 from .ocv import OCVTable
-from .scheduling import check_excitation, scheduling_input, spline_basis, validate_knots
+from .scheduling import check_excitation, scheduling_input, spline_design, validate_knots
 from ._lti import simulate_lti
 from .standard_form import to_standard_form
 
@@ -80,13 +79,11 @@ class IsothermalModel(eqx.Module):
 
     def input_gain(self, z: ArrayLike, direction: str) -> np.ndarray:
         """``b(z, dir)``: gain from current (A) to each state, shape (..., n)."""
-        basis = np.concatenate([np.ones_like(np.asarray(z, float))[..., None], np.asarray(spline_basis(z, self.knots))], -1)
-        return basis @ self._coeffs(self.B, direction).T
+        return np.asarray(spline_design(z, self.knots)) @ self._coeffs(self.B, direction).T
 
     def feedthrough(self, z: ArrayLike, direction: str) -> np.ndarray:
         """``D(z, dir)``: instantaneous over-voltage per ampere (ohm), shape (...,)."""
-        basis = np.concatenate([np.ones_like(np.asarray(z, float))[..., None], np.asarray(spline_basis(z, self.knots))], -1)
-        return basis @ self._coeffs(self.D, direction)[0]
+        return np.asarray(spline_design(z, self.knots)) @ self._coeffs(self.D, direction)[0]
 
 
 class EquivalentCircuit(eqx.Module):

@@ -32,7 +32,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .errors import LpvjaxError
 from .isothermal import IsothermalModel, equivalent_circuit
-from .scheduling import spline_basis
+from .scheduling import spline_design
 
 
 class LPVModel(eqx.Module):
@@ -82,15 +82,10 @@ class LPVModel(eqx.Module):
         ``direction`` is 0 for charge, 1 for discharge.  Shapes (...,), (..., n), (..., n).
         """
         log_tau, rc, r0c = self.at_temperature(temperature_c, extrapolate=extrapolate)
-        basis = _basis(z, self.knots)
+        basis = spline_design(z, self.knots)
         r0 = jnp.sum(basis * r0c[..., direction, :], -1)
         r = jnp.sum(basis[..., None, :] * rc[..., :, direction, :], -1)
         return r0, r, jnp.exp(log_tau)
-
-
-def _basis(z, knots):
-    z = jnp.asarray(z, jnp.float64)
-    return jnp.concatenate([jnp.ones_like(z)[..., None], spline_basis(z, knots)], -1)
 
 
 INTERPOLATIONS = ("arrhenius", "linear")

@@ -36,6 +36,12 @@ def spline_basis(z: ArrayLike, knots: ArrayLike) -> Float[Array, "... s"]:
     return jnp.maximum(z[..., None] - knots, 0.0)
 
 
+def spline_design(z: ArrayLike, knots: ArrayLike) -> Float[Array, "... s1"]:
+    """``[1, L_rho_1(z), ..., L_rho_s(z)]``: the row that multiplies a gain's spline coefficients."""
+    z = jnp.asarray(z, jnp.float64)
+    return jnp.concatenate([jnp.ones_like(z)[..., None], spline_basis(z, knots)], -1)
+
+
 def scheduling_input(current_a: ArrayLike, z: ArrayLike, knots: ArrayLike) -> Float[Array, "... m"]:
     """Augmented input ``mu = [u_c, p(z) u_c, u_d, p(z) u_d]`` (A and A x SoC), shape (..., 2(s+1))."""
     i = jnp.asarray(current_a, jnp.float64)

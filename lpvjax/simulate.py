@@ -15,7 +15,8 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .data import soc
 from .errors import LpvjaxError
-from .model import _basis, check_temperatures
+from .model import check_temperatures
+from .scheduling import spline_design
 from .ocv import check_coverage
 
 
@@ -63,7 +64,7 @@ def lpv_overvoltage(
     mode Jacobians small) or one value per sample.
     """
     log_tau, rc, r0c = model.at_temperature(temperature_c, extrapolate=extrapolate)
-    basis = _basis(z, model.knots)  # (N, s+1)
+    basis = spline_design(z, model.knots)  # (N, s+1)
     on_d = (current_a > 0).astype(basis.dtype)[:, None]
     b_c, b_d = basis * (1.0 - on_d), basis * on_d  # the direction picks the coefficient set
     if jnp.ndim(temperature_c) == 0:  # one temperature: evaluate the model once, then matmuls
