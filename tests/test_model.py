@@ -1,7 +1,6 @@
 """Standard form, RC reading, LPV model over temperature, simulator, model files."""
 
 import json
-import warnings
 
 import equinox as eqx
 import jax

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lpvjax._sensitivity import _scan, isothermal_response, node_basis
+from lpvjax._sensitivity import _scan, isothermal_response
 from lpvjax.data import make_test, soc
 from lpvjax.errors import LpvjaxError
 from lpvjax.model import LPVModel
