@@ -20,10 +20,6 @@ import numpy as np
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
 
-class FitFailed(RuntimeError):
-    """A fit ran but did not produce a usable model (exit code 1)."""
-
-
 def _say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
@@ -82,11 +78,12 @@ def cmd_fit(args) -> int:
         progress=_say,
     )
     _print_fit(fit)
-    model, kind = fit.model, "subspace"
+    model, kind, status = fit.model, "subspace", None
     if args.refine:
-        model, kind = _refine_step(fit.model, campaign, args.max_steps)
+        model, kind, status = _refine_step(fit.model, campaign, args.max_steps)
     meta = {
         "kind": kind,
+        "refinement_status": status,
         "cell": campaign.cell,
         "campaign": str(args.campaign),
         "order": fit.order,
@@ -97,11 +94,18 @@ def cmd_fit(args) -> int:
     }
     save_model(model, args.output, meta)
     _say(f"identified {len(fit.isothermal)} temperatures in {time.perf_counter() - t0:.1f} s; wrote {args.output}")
+    if status is not None and status.startswith(("failed", "no-improvement")):
+        _say(f"lpvjax fit: refinement {status}; {args.output} holds the unrefined subspace model")
+        return EXIT_FAILED
     return EXIT_OK
 
 
 def _refine_step(model, campaign, max_steps: int):
-    """Joint refinement on the campaign's fit tests; prints RMS before/after per test."""
+    """Joint refinement on the campaign's fit tests; prints RMS before/after per test.
+
+    Returns ``(model, kind, status)``; on a failed solve the model is the
+    starting one (``refine`` never loses it) and ``kind`` stays "subspace".
+    """
     from .pipeline import campaign_ocv
     from .refine import refine
 
@@ -116,8 +120,8 @@ def _refine_step(model, campaign, max_steps: int):
     _say(f"refinement: {res.status} after {res.n_steps} steps, cost {res.cost_before:.5g} -> {res.cost_after:.5g}, "
          f"{res.seconds:.1f} s")
     if res.status.startswith(("failed", "no-improvement")):
-        raise FitFailed(f"refinement {res.status}; the subspace model was kept unchanged")
-    return res.model, "refined"
+        return model, "subspace", res.status
+    return res.model, "refined", res.status
 
 
 def _progress_line(step: int, cost: float) -> None:
@@ -173,7 +177,7 @@ def cmd_demo(args) -> int:
     save_model(fit.model, out / "model_subspace.json", {"kind": "subspace"})
 
     t0 = time.perf_counter()
-    refined, _ = _refine_step(fit.model, campaign, args.max_steps)
+    refined, _, _ = _refine_step(fit.model, campaign, args.max_steps)
     stages.append(("joint refinement over all temperatures", time.perf_counter() - t0))
     save_model(refined, out / "model_refined.json", {"kind": "refined"})
 
@@ -286,11 +290,6 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exc()
         _say(f"lpvjax {args.command}: error: {e}")
         return EXIT_BAD_INPUT
-    except FitFailed as e:
-        if args.debug:
-            traceback.print_exc()
-        _say(f"lpvjax {args.command}: fit failed: {e}")
-        return EXIT_FAILED
     except Exception as e:  # noqa: BLE001 - report, exit 1; --debug shows the traceback
         if args.debug:
             traceback.print_exc()

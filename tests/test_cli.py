@@ -57,3 +57,23 @@ def test_validate_outside_temperature_range(fitted, tmp_path, capsys):
     assert main(["validate", str(model), str(other)]) == 2
     assert "outside the model's range [15, 35]" in capsys.readouterr().err
     assert main(["validate", str(model), str(other), "--extrapolate"]) == 0
+
+
+def test_failed_refinement_exit_1_keeps_subspace_model(small_campaign, tmp_path, capsys, monkeypatch):
+    import importlib
+
+    refine_module = importlib.import_module("lpvjax.refine")  # the module, not the re-exported function
+
+    real = refine_module.refine
+
+    def failing(model, tests, ocv, **kw):
+        res = real(model, tests, ocv, **{**kw, "max_steps": 1})
+        return type(res)(**{**{f: getattr(res, f) for f in res.__dataclass_fields__}, "status": "failed: injected"})
+
+    monkeypatch.setattr(refine_module, "refine", failing)
+    out = tmp_path / "f.json"
+    code = main(["fit", str(small_campaign), "--order", "2", "--block-rows", "20", "--refine", "-o", str(out)])
+    assert code == 1
+    assert "holds the unrefined subspace model" in capsys.readouterr().err
+    meta = json.loads(out.read_text())["metadata"]
+    assert meta["kind"] == "subspace" and meta["refinement_status"] == "failed: injected"
