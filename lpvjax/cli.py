@@ -1,4 +1,4 @@
-"""Command line: ``lpvjax demo | fit | validate``.
+"""Command line: ``lpvjax demo | fit | validate | plot``.
 
 Exit codes scripts can rely on: 0 success, 1 a fit or computation failed,
 2 bad input (a file, column, option or value that must be fixed).  Errors
@@ -149,6 +149,28 @@ def cmd_validate(args) -> int:
     return EXIT_OK
 
 
+def cmd_plot(args) -> int:
+    from . import plots
+    from .campaign import load_campaign
+    from .pipeline import validate_campaign
+    from .serialization import load_model
+
+    model, _ = load_model(args.model)
+    campaign = load_campaign(args.campaign)
+    temps = [t for t in campaign.temperatures if model.temperature_range[0] <= t <= model.temperature_range[1]]
+    figures = {"time_constants": plots.time_constants(model), "rms": plots.rms_table_figure(validate_campaign(model, campaign))}
+    if len(np.asarray(model.temperatures_c)) > 1:
+        figures.update({"r0_surface_charge": plots.r0_surface(model, 0), "r0_surface_discharge": plots.r0_surface(model, 1)})
+    for temp in temps:
+        figures[f"r0_vs_soc_{temp:g}C"] = plots.r0_vs_soc(model, temp)
+    for test in campaign.tests:
+        if test.role in ("fit", "validate") and test.temperature_c in temps:
+            figures[f"voltage_{Path(test.source).stem}"] = plots.voltage_fit(model, test, campaign.ocv)
+    paths = plots.save_all(figures, args.output)
+    print("\n".join(str(p) for p in paths))
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------
 # demo
 
@@ -271,6 +293,17 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--json", action="store_true", help="print JSON instead of a table")
     v.add_argument("--extrapolate", action="store_true", help="allow temperatures outside the model's range")
     v.set_defaults(func=cmd_validate)
+
+    pl = sub.add_parser(
+        "plot", help="figures of a model on a campaign",
+        description="Write PNG figures: time constants and R0 surfaces of the model, R0 vs SoC per "
+        "temperature, measured vs simulated voltage of every fit/validate test, RMS per test.",
+        epilog="example: lpvjax plot model.json data/my_cell -o figures/",
+    )
+    pl.add_argument("model", help="model file written by lpvjax fit")
+    pl.add_argument("campaign", help="campaign folder")
+    pl.add_argument("-o", "--output", default="figures", help="folder for the PNG files (default: figures)")
+    pl.set_defaults(func=cmd_plot)
     return p
 
 

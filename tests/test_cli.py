@@ -77,3 +77,12 @@ def test_failed_refinement_exit_1_keeps_subspace_model(small_campaign, tmp_path,
     assert "holds the unrefined subspace model" in capsys.readouterr().err
     meta = json.loads(out.read_text())["metadata"]
     assert meta["kind"] == "subspace" and meta["refinement_status"] == "failed: injected"
+
+
+def test_plot_writes_figures(small_campaign, fitted, tmp_path, capsys):
+    out = tmp_path / "figs"
+    assert main(["plot", str(fitted), str(small_campaign), "-o", str(out)]) == 0
+    names = {p.name for p in out.iterdir()}
+    assert {"time_constants.png", "rms.png", "r0_surface_charge.png", "r0_vs_soc_15C.png",
+            "voltage_pulse_35C.png"} <= names
+    assert all((out / n).stat().st_size > 5000 for n in names)
