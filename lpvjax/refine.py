@@ -100,12 +100,11 @@ def to_model(params: RefineParams, template: LPVModel) -> LPVModel:
 class Batch(eqx.Module):
     """Tests padded to one length for ``vmap``: arrays (n_tests, N_max), mask 1 on real samples.
 
-    ``temperature`` is one soak temperature per test (n_tests,)."""
+    ``h`` is the node basis of each sample (n_tests, N_max, 2, s+1);
+    ``t_index``/``t_weight`` place each test's temperature on the model's grid."""
 
     dt: Array
     current: Array
-    z: Array
-    temperature: Array
     y: Array
     mask: Array
     weight: Array
@@ -150,11 +149,17 @@ def make_batch(
     else:
         t_index, t_weight = temperature_weights(model.temperatures_c, jnp.asarray(temps), model.interpolation)
     return Batch(
-        *(jnp.asarray(rows[k]) for k in ("dt", "current", "z")),
-        jnp.asarray(temps),
-        *(jnp.asarray(rows[k]) for k in ("y", "mask")),
-        jnp.asarray(w), h, jnp.asarray(t_index), jnp.asarray(t_weight), model.interpolation == "arrhenius",
-        np.array([t.n_samples for t in tests]), tuple(t.source for t in tests),
+        dt=jnp.asarray(rows["dt"]),
+        current=jnp.asarray(rows["current"]),
+        y=jnp.asarray(rows["y"]),
+        mask=jnp.asarray(rows["mask"]),
+        weight=jnp.asarray(w),
+        h=h,
+        t_index=jnp.asarray(t_index),
+        t_weight=jnp.asarray(t_weight),
+        log_interpolation=model.interpolation == "arrhenius",
+        n_samples=np.array([t.n_samples for t in tests]),
+        sources=tuple(t.source for t in tests),
     )
 
 
