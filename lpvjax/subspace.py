@@ -527,16 +527,17 @@ def choose_order(
     rule: Literal["gap", "threshold", "noise-floor"] = "gap",
     threshold: float = 1e-3,
     max_order: int | None = None,
+    floor_factor: float = 2.0,
 ) -> int:
     """Model order from the singular values of the subspace projection (host-side, numpy).
 
     ``rule="gap"``: the ``n <= max_order`` with the largest drop ``log(s[n-1] / s[n])``.
     ``rule="threshold"``: the number of normalised values ``s / s[0]`` above ``threshold``
     (clipped to ``[1, max_order]``).  ``max_order`` defaults to ``len(s) - 1``.
-    ``rule="noise-floor"``: the number of ``s[:max_order]`` above ``threshold`` times the
+    ``rule="noise-floor"``: the number of ``s[:max_order]`` above ``floor_factor`` times the
     noise floor, the median of the values beyond ``max_order`` (which white noise makes
-    flat); ``threshold`` below 1.5 is replaced by 2.  Unlike the largest gap it does not
-    stop at the first, dominant value when a weaker mode still stands clear of the noise.
+    flat).  Unlike the largest gap it does not stop at the first, dominant value when a
+    weaker mode still stands clear of the noise.
     """
     s = np.asarray(singular_values, dtype=np.float64).ravel()
     if s.size < 2:
@@ -566,8 +567,9 @@ def choose_order(
     if rule == "noise-floor":
         tail = s[kmax + 1 :] if s.size - (kmax + 1) >= 3 else s[-max(3, s.size // 3) :]
         floor = float(np.median(tail))
-        factor = threshold if threshold >= 1.5 else 2.0
-        k = int(np.sum(s[:kmax] > factor * floor))
+        if not floor_factor > 1.0:
+            raise SubspaceError(f"floor_factor={floor_factor} is invalid: it must be > 1 (e.g. 2)")
+        k = int(np.sum(s[:kmax] > floor_factor * floor))
         return int(min(max(k, 1), kmax))
     raise SubspaceError(f"order_rule/rule={rule!r} is not known: use 'gap', 'threshold' or 'noise-floor'")
 
