@@ -51,6 +51,7 @@ class IsothermalModel(eqx.Module):
         form: ``"diagonal"`` (RC standard form), ``"real-modal"`` or ``"general"``.
         singular_values: singular values used to choose the order.
         notes: warnings raised during identification (form, sampling, ...).
+        soc_range: lowest and highest SoC in the identification data.
     """
 
     temperature_c: float
@@ -63,6 +64,7 @@ class IsothermalModel(eqx.Module):
     form: str = eqx.field(static=True)
     singular_values: np.ndarray
     notes: tuple[str, ...] = eqx.field(static=True, default=())
+    soc_range: tuple[float, float] = eqx.field(static=True, default=(0.0, 1.0))
 
     @property
     def order(self) -> int:
@@ -313,6 +315,7 @@ def identify_isothermal(
         form=sf.form,
         singular_values=np.asarray(res.singular_values),
         notes=tuple(notes),
+        soc_range=(min(float(p.z.min()) for p in data), max(float(p.z.max()) for p in data)),
     )
     rms = np.array([1e3 * np.sqrt(np.mean((simulate_prepared(model, p) - p.y) ** 2)) for p in data])
     return IsothermalResult(model, rms, tuple(t.source for t in tests), res)

@@ -47,6 +47,9 @@ class LPVModel(eqx.Module):
             log resistances at the SoC nodes and log time constants linear in
             1/T, exact for Arrhenius parameters; needs positive resistances at
             the nodes) or ``"linear"`` (coefficients and log tau linear in T).
+        soc_range: the SoC range the model was identified on (the union over
+            temperatures); simulating or refining outside it is an error unless
+            extrapolation is asked for.
     """
 
     temperatures_c: Float[Array, " n_T"]
@@ -55,6 +58,7 @@ class LPVModel(eqx.Module):
     r_coef: Float[Array, "n_T n 2 s1"]
     r0_coef: Float[Array, "n_T 2 s1"]
     interpolation: str = eqx.field(static=True, default="arrhenius")
+    soc_range: tuple[float, float] = eqx.field(static=True, default=(0.0, 1.0))
 
     def __check_init__(self):
         if self.interpolation not in INTERPOLATIONS:
@@ -154,6 +158,25 @@ def _interp_temperature(model: LPVModel, temperature_c, extrapolate: bool):
     return lerp(model.log_tau), log_lerp(model.r_coef), log_lerp(model.r0_coef)
 
 
+#: SoC margin (fraction) allowed beyond a model's identified SoC range.
+SOC_MARGIN = 0.02
+
+
+def check_soc(model: LPVModel, z: np.ndarray, *, extrapolate: bool, what: str) -> None:
+    """Host-side check that SoC ``z`` stays in the model's identified range; names the sample."""
+    lo, hi = model.soc_range
+    if extrapolate:
+        return
+    bad = np.flatnonzero((z < lo - SOC_MARGIN) | (z > hi + SOC_MARGIN))
+    if bad.size:
+        k = int(bad[0])
+        raise LpvjaxError(
+            f"{what}, sample {k}: SoC {z[k]:.4f} is outside the SoC range the model was identified on "
+            f"[{lo:.3f}, {hi:.3f}] (+- {SOC_MARGIN:g}); its spline gains there are extrapolations. Fit "
+            "with data that cover it, or allow extrapolation explicitly (extrapolate=True / --extrapolate)."
+        )
+
+
 def check_temperatures(model: LPVModel, temperatures: Sequence[float], *, extrapolate: bool, what: str) -> None:
     """Host-side check that ``temperatures`` lie on the model's grid range; names the offender."""
     lo, hi = model.temperature_range
@@ -225,12 +248,13 @@ def from_isothermal(
                 )
                 interpolation = "linear"
                 break
+    soc_range = (min(m.soc_range[0] for m in models), max(m.soc_range[1] for m in models))
     full = LPVModel(jnp.asarray(temps), jnp.asarray(knots), jnp.asarray(log_tau), jnp.asarray(r_coef),
-                    jnp.asarray(r0_coef), interpolation)
+                    jnp.asarray(r0_coef), interpolation, soc_range)
     if temperatures_c is None:
         return full
     grid = np.asarray(temperatures_c, np.float64)
     if np.any(np.diff(grid) <= 0):
         raise LpvjaxError(f"temperatures_c {grid.tolist()} must be strictly increasing.")
     lt, rc, r0c = full.at_temperature(jnp.asarray(grid), extrapolate=True)
-    return LPVModel(jnp.asarray(grid), jnp.asarray(knots), lt, rc, r0c, full.interpolation)
+    return LPVModel(jnp.asarray(grid), jnp.asarray(knots), lt, rc, r0c, full.interpolation, soc_range)

@@ -39,7 +39,7 @@ from jaxtyping import Array, Float
 
 from .data import Test, soc
 from .errors import LpvjaxError
-from .model import LPVModel, check_temperatures, node_matrix, nodes_to_coef, temperature_weights
+from .model import LPVModel, check_soc, check_temperatures, node_matrix, nodes_to_coef, temperature_weights
 from .ocv import OCVTable, check_coverage
 from ._lapack_threads import single_thread_lapack
 from ._sensitivity import isothermal_response, node_basis
@@ -94,6 +94,7 @@ def to_model(params: RefineParams, template: LPVModel) -> LPVModel:
         nodes_to_coef(jnp.exp(params.log_r), template.knots),
         nodes_to_coef(jnp.exp(params.log_r0), template.knots),
         template.interpolation,
+        template.soc_range,
     )
 
 
@@ -129,6 +130,7 @@ def make_batch(
         z = soc(t)
         temp = np.full(n, t.temperature_c)
         check_coverage(ocv, z, temp, extrapolate=extrapolate, source=t.source)
+        check_soc(model, z, extrapolate=extrapolate, what=t.source)
         rows["dt"][e] = 1.0
         rows["dt"][e, :n] = sample_periods(t.time_s)
         rows["current"][e, :n] = t.current_a
@@ -337,8 +339,8 @@ def refine(
         raise LpvjaxError("refine: no tests given.")
     check_temperatures(model, [t.temperature_c for t in tests], extrapolate=extrapolate, what="refine")
     if interpolation is not None and interpolation != model.interpolation:
-        model = LPVModel(
-            model.temperatures_c, model.knots, model.log_tau, model.r_coef, model.r0_coef, interpolation)
+        model = LPVModel(model.temperatures_c, model.knots, model.log_tau, model.r_coef, model.r0_coef,
+                         interpolation, model.soc_range)
     notes: list[str] = []
     params0 = to_params(model, len(tests), notes)
     for msg in notes:

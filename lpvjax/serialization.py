@@ -36,6 +36,7 @@ def save_model(model: LPVModel, path: str | os.PathLike, metadata: dict[str, Any
     path = Path(path)
     body = {f: np.asarray(getattr(model, f)).tolist() for f in _FIELDS}
     body["temperature_interpolation"] = model.interpolation
+    body["soc_range"] = list(model.soc_range)
     doc = {"format": FORMAT, "version": VERSION, "model": body, "metadata": metadata or {}}
     path.write_text(json.dumps(doc) + "\n")
     return path
@@ -79,5 +80,8 @@ def load_model(path: str | os.PathLike) -> tuple[LPVModel, dict[str, Any]]:
     interp = body.get("temperature_interpolation")
     if interp is None:
         raise ModelFileError(f"{path}: field 'model.temperature_interpolation' is missing; the file is incomplete.")
-    model = LPVModel(*(jnp.asarray(arrays[f]) for f in _FIELDS), str(interp))
+    rng = body.get("soc_range")
+    if not (isinstance(rng, list) and len(rng) == 2 and all(isinstance(x, (int, float)) for x in rng)):
+        raise ModelFileError(f"{path}: field 'model.soc_range' is missing or not [low, high].")
+    model = LPVModel(*(jnp.asarray(arrays[f]) for f in _FIELDS), str(interp), (float(rng[0]), float(rng[1])))
     return model, dict(doc.get("metadata") or {})

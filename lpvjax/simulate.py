@@ -15,7 +15,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .data import soc
 from .errors import LpvjaxError
-from .model import check_temperatures
+from .model import check_soc, check_temperatures
 from .scheduling import spline_design
 from .ocv import check_coverage
 
@@ -119,8 +119,9 @@ def simulate(
     The initial branch voltages ``x0`` (V) default to zero (a test that starts
     after a long rest).  The temperature is the test's soak temperature, or
     its measured temperature when ``use_measured_temperature`` (then it may
-    vary in time).  Temperatures outside the model's grid and SoC outside
-    the OCV table are errors unless ``extrapolate``.
+    vary in time).  Temperatures outside the model's grid, SoC outside the
+    range the model was identified on, and SoC outside the OCV table are
+    errors unless ``extrapolate``.
     """
     z = soc(test)
     if use_measured_temperature:
@@ -131,6 +132,7 @@ def simulate(
         temp = np.full_like(z, test.temperature_c)
     check_temperatures(model, [float(temp.min()), float(temp.max())], extrapolate=extrapolate, what=test.source)
     check_coverage(ocv, z, temp, extrapolate=extrapolate, source=test.source)
+    check_soc(model, z, extrapolate=extrapolate, what=test.source)
     x0 = jnp.zeros(model.order) if x0 is None else jnp.asarray(x0, jnp.float64)
     n = z.shape[0]
     dt, cur, zz, tt = (_pad(a, edge) for a, edge in (

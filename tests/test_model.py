@@ -224,6 +224,11 @@ def test_model_file_errors(tmp_path):
     (tmp_path / "f.json").write_text(json.dumps(doc))
     with pytest.raises(ModelFileError, match="'model.r0_coef' is missing"):
         load_model(tmp_path / "f.json")
+    doc["model"]["r0_coef"] = np.asarray(lpv.r0_coef).tolist()
+    del doc["model"]["soc_range"]
+    (tmp_path / "s.json").write_text(json.dumps(doc))
+    with pytest.raises(ModelFileError, match="'model.soc_range' is missing"):
+        load_model(tmp_path / "s.json")
     (tmp_path / "x.json").write_text("{}")
     with pytest.raises(ModelFileError, match="not an lpvjax model file"):
         load_model(tmp_path / "x.json")

@@ -117,3 +117,14 @@ def test_refine_bad_input():
     narrow = make_ocv_table([0.5, 1.0], 25.0, [3.3, 3.5])
     with pytest.raises(LpvjaxError, match="outside the OCV table's SoC range"):
         refine(truth, tests, narrow)
+
+
+def test_soc_outside_identified_range():
+    t = _truth()
+    narrow = LPVModel(t.temperatures_c, t.knots, t.log_tau, t.r_coef, t.r0_coef, "arrhenius", (0.5, 0.95))
+    tests = _tests(_truth(), [0.0], n=3000)  # SoC 0.9 -> ~0.3
+    with pytest.raises(LpvjaxError, match=r"t0.csv, sample \d+: SoC 0.4\d+ is outside the SoC range the model was identified on \[0.500, 0.950\]"):
+        refine(narrow, tests, OCV)
+    with pytest.raises(LpvjaxError, match="outside the SoC range the model was identified on"):
+        simulate(narrow, tests[0], OCV)
+    simulate(narrow, tests[0], OCV, extrapolate=True)
