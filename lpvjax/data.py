@@ -76,6 +76,12 @@ class Test(eqx.Module):
 # validation
 
 
+def first_out_of_range(x: np.ndarray, lo: float, hi: float) -> tuple[int, int] | None:
+    """``(index of the first sample outside [lo, hi], how many are)``, or None when all are inside."""
+    bad = np.flatnonzero((x < lo) | (x > hi))
+    return (int(bad[0]), int(bad.size)) if bad.size else None
+
+
 def _where(source: str, column: str, index: int, *, csv_rows: bool) -> str:
     """Human-readable location of one sample."""
     if csv_rows:  # header is line 1, sample 0 is line 2

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from .data import first_out_of_range
 from .errors import LpvjaxError
 from .isothermal import IsothermalModel, equivalent_circuit
 from .scheduling import spline_design
@@ -167,9 +168,8 @@ def check_soc(model: LPVModel, z: np.ndarray, *, extrapolate: bool, what: str) -
     lo, hi = model.soc_range
     if extrapolate:
         return
-    bad = np.flatnonzero((z < lo - SOC_MARGIN) | (z > hi + SOC_MARGIN))
-    if bad.size:
-        k = int(bad[0])
+    if (out := first_out_of_range(z, lo - SOC_MARGIN, hi + SOC_MARGIN)) is not None:
+        k = out[0]
         raise LpvjaxError(
             f"{what}, sample {k}: SoC {z[k]:.4f} is outside the SoC range the model was identified on "
             f"[{lo:.3f}, {hi:.3f}] (+- {SOC_MARGIN:g}); its spline gains there are extrapolations. Fit "

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .data import Test, soc
+from .data import Test, first_out_of_range, soc
 from .errors import DataError
 
 
@@ -160,19 +160,17 @@ def check_coverage(
     if extrapolate:
         return
     lo, hi = table.soc_range
-    bad = np.flatnonzero((z < lo) | (z > hi))
-    if bad.size:
-        k = int(bad[0])
+    if (out := first_out_of_range(z, lo, hi)) is not None:
+        k, count = out
         raise DataError(
             f"{source}, sample {k}: SoC {z[k]:.4f} is outside the OCV table's SoC range "
-            f"[{lo:g}, {hi:g}] ({bad.size} samples). Extend the OCV table, check initial_soc and "
+            f"[{lo:g}, {hi:g}] ({count} samples). Extend the OCV table, check initial_soc and "
             "capacity_ah, or pass extrapolate=True."
         )
     if np.asarray(table.temperature_c).size > 1:
         tlo, thi = table.temperature_range
-        bad = np.flatnonzero((temperature_c < tlo) | (temperature_c > thi))
-        if bad.size:
-            k = int(bad[0])
+        if (out := first_out_of_range(temperature_c, tlo, thi)) is not None:
+            k = out[0]
             raise DataError(
                 f"{source}, sample {k}: temperature {temperature_c[k]:g} degC is outside the OCV "
                 f"table's range [{tlo:g}, {thi:g}] degC. Add OCV data at that temperature or pass "
