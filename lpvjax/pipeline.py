@@ -3,7 +3,8 @@
 :func:`fit_campaign` identifies every temperature of a campaign (tests with
 role ``fit``) with one common order and knot set and interpolates the
 isothermal models into an :class:`~lpvjax.model.LPVModel`;
-:func:`validate_campaign` simulates every test and reports RMS errors.
+:func:`validate_campaign` simulates every test and reports RMS errors;
+:func:`rms_table` arranges two models' scores in the layout of the paper's Table 1.
 """
 
 from __future__ import annotations
@@ -201,3 +202,39 @@ def validate_campaign(
     tests = [t for t in campaign.tests if t.role in roles]
     check_temperatures(model, [t.temperature_c for t in tests], extrapolate=extrapolate, what=campaign.path or "campaign")
     return [rms_errors(model, t, ocv, extrapolate=extrapolate) for t in tests]
+
+
+#: Column names of :func:`rms_table` rows (the layout of Hu & Yurkovich's Table 1).
+RMS_TABLE_HEADER = ("T/degC", "fit: subspace", "fit: refined", "validation: subspace", "validation: refined")
+
+
+def rms_table(
+    before: Sequence[TestScore],
+    after: Sequence[TestScore],
+    temperatures: Sequence[float] | None = None,
+    *,
+    field: str = "rms_mv",
+) -> list[tuple[float, float | None, float | None, float | None, float | None]]:
+    """RMS errors (mV) in the layout of the paper's Table 1, one row per temperature.
+
+    ``before`` and ``after`` are :func:`validate_campaign` scores of two
+    models (e.g. subspace-only and refined).  Each row is ``(temperature,
+    fit before, fit after, validation before, validation after)`` (see
+    :data:`RMS_TABLE_HEADER`); a cell is ``None`` where no test of that role
+    exists at that temperature, and the quadratic mean of the tests' values
+    where there are several.  ``temperatures`` default to all in the scores;
+    ``field`` is ``"rms_mv"`` (whole test) or ``"rms_mv_soc_5_95"``.
+    """
+    if field not in ("rms_mv", "rms_mv_soc_5_95"):
+        raise LpvjaxError(f"rms_table: field {field!r}; use 'rms_mv' or 'rms_mv_soc_5_95'.")
+    if temperatures is None:
+        temperatures = sorted({s.temperature_c for s in (*before, *after)})
+
+    def cell(scores: Sequence[TestScore], temp: float, role: str) -> float | None:
+        v = [float(getattr(s, field)) for s in scores if s.role == role and abs(s.temperature_c - temp) < 1e-9]
+        return float(np.sqrt(np.mean(np.square(v)))) if v else None
+
+    return [
+        (float(t), cell(before, t, "fit"), cell(after, t, "fit"), cell(before, t, "validate"), cell(after, t, "validate"))
+        for t in temperatures
+    ]
