@@ -1,4 +1,4 @@
-"""Command line: ``lpvjax demo | fit | validate | plot``.
+"""Command line: ``lpvjax demo | fit | validate | simulate | plot``.
 
 Exit codes scripts can rely on: 0 success, 1 a fit or computation failed,
 2 bad input (a file, column, option or value that must be fixed).  Errors
@@ -33,10 +33,15 @@ def _knots(text: str) -> list[float]:
         ) from None
 
 
-def _print_table(rows: list[list[str]], header: list[str]) -> None:
+def _print_table(rows: list[list[str]], header: list[str], file=None) -> None:
     widths = [max(len(str(r[c])) for r in [header, *rows]) for c in range(len(header))]
     for r in [header, ["-" * w for w in widths], *rows]:
-        print("  ".join(str(x).rjust(w) for x, w in zip(r, widths)))
+        print("  ".join(str(x).rjust(w) for x, w in zip(r, widths)), file=file)
+
+
+def _format_rms_rows(rows, digits: int = 3) -> list[list[str]]:
+    """:func:`lpvjax.pipeline.rms_table` rows as text ("-" where a model has no test)."""
+    return [[f"{r[0]:g}", *("-" if v is None else f"{v:.{digits}f}" for v in r[1:])] for r in rows]
 
 
 # --------------------------------------------------------------------------
@@ -53,7 +58,7 @@ def _print_fit(fit) -> None:
             ec = equivalent_circuit(m, np.array([0.5]))
             taus = ", ".join(f"{t:.4g}" for t in ec.tau_s)
             r0 = f"{1e3 * ec.r0_ohm[1, 0]:.3f} / {1e3 * ec.r0_ohm[0, 0]:.3f}"
-        except Exception as e:  # no RC reading: say why in the table
+        except Exception as e:  # noqa: BLE001 - no RC reading: say why in the table
             taus, r0 = f"({m.form})", str(e)[:40]
         rows.append([f"{m.temperature_c:g}", str(m.order), taus, r0, ", ".join(f"{x:.2f}" for x in r.rms_mv)])
     _print_table(rows, ["T/degC", "order", "tau_k/s", "R0(50%) dis/chg mOhm", "fit RMS/mV"])
@@ -138,6 +143,7 @@ def cmd_validate(args) -> int:
 
     model, _ = load_model(args.model)
     campaign = load_campaign(args.campaign)
+    _say(f"simulating {sum(t.role in ('fit', 'validate') for t in campaign.tests)} fit/validate tests ...")
     scores = validate_campaign(model, campaign, extrapolate=args.extrapolate)
     if args.json:
         print(json.dumps({"tests": [s.as_dict() for s in scores]}, indent=1))
@@ -158,6 +164,7 @@ def cmd_plot(args) -> int:
     model, _ = load_model(args.model)
     campaign = load_campaign(args.campaign)
     temps = [t for t in campaign.temperatures if model.temperature_range[0] <= t <= model.temperature_range[1]]
+    _say(f"drawing figures for {len(temps)} temperatures into {args.output}/ ...")
     figures = {"time_constants": plots.time_constants(model), "rms": plots.rms_table_figure(validate_campaign(model, campaign))}
     if len(np.asarray(model.temperatures_c)) > 1:
         figures.update({"r0_surface_charge": plots.r0_surface(model, 0), "r0_surface_discharge": plots.r0_surface(model, 1)})
@@ -172,12 +179,151 @@ def cmd_plot(args) -> int:
 
 
 # --------------------------------------------------------------------------
+# simulate
+
+#: Columns of a current-profile CSV that ``lpvjax simulate`` reads (DATA_FORMAT.md).
+PROFILE_COLUMNS = ("time_s", "current_a")
+_PLACEHOLDER_V = 3.0  # stands in for the voltage of a profile without one (never written out)
+
+
+def _test_name(test) -> str:
+    return Path(test.source).name
+
+
+def _pick_tests(campaign, name: str | None):
+    """The campaign tests to simulate: the one named ``name`` (file or stem), or every fit/validate test."""
+    from .errors import LpvjaxError
+
+    if name is None:
+        tests = [t for t in campaign.tests if t.role in ("fit", "validate")]
+        if not tests:
+            raise LpvjaxError(f"{campaign.path}: has no test with role 'fit' or 'validate'; name one with --test.")
+        return tests
+    hits = [t for t in campaign.tests if name in (_test_name(t), Path(_test_name(t)).stem)]
+    if not hits:
+        names = ", ".join(_test_name(t) for t in campaign.tests)
+        raise LpvjaxError(f"{campaign.path}: no test named {name!r}; the campaign has: {names}.")
+    return hits[:1]
+
+
+def _read_profile(args):
+    """A current-profile CSV as a :class:`~lpvjax.data.Test`, the OCV table, and whether it has measured voltage."""
+    from .campaign import load_campaign, read_csv_columns, read_ocv_csv
+    from .data import make_test
+    from .errors import LpvjaxError
+
+    path = Path(args.source)
+    if args.ocv is None:
+        raise LpvjaxError(f"{path}: a profile CSV needs an OCV table: give --ocv ocv.csv (or a campaign folder).")
+    ocv_path = Path(args.ocv)
+    capacity, eta = args.capacity, args.coulombic_efficiency
+    if ocv_path.is_dir() or ocv_path.suffix == ".json":  # a campaign: its OCV table, capacity and efficiency
+        camp = load_campaign(ocv_path)
+        if camp.ocv is None:
+            raise LpvjaxError(f"{ocv_path}: campaign has no OCV table ('ocv' in campaign.json); give --ocv ocv.csv.")
+        ocv = camp.ocv
+        capacity = camp.capacity_ah if capacity is None else capacity
+        eta = camp.coulombic_efficiency if eta is None else eta
+    else:
+        ocv = read_ocv_csv(ocv_path)
+    missing = [what for what, val in (
+        ("--initial-soc (the SoC at its first sample, 0..1)", args.initial_soc),
+        ("--capacity (Ah; or --ocv CAMPAIGN to take the campaign's)", capacity)) if val is None]
+    if missing:
+        raise LpvjaxError(f"{path}: a profile CSV needs {' and '.join(missing)}.")
+    cols = read_csv_columns(path, PROFILE_COLUMNS, optional=("voltage_v", "temperature_c"))
+    measured_t = cols.get("temperature_c")
+    temperature = args.temperature
+    if temperature is None:
+        if not (args.use_measured_temperature and measured_t is not None):
+            raise LpvjaxError(f"{path}: give --temperature (degC) for the profile, or --use-measured-temperature "
+                              "with a 'temperature_c' column in the CSV.")
+        temperature = float(np.median(measured_t))
+    has_v = "voltage_v" in cols
+    test = make_test(
+        cols["time_s"], cols["current_a"], cols["voltage_v"] if has_v else np.full_like(cols["time_s"], _PLACEHOLDER_V),
+        temperature_c=temperature, initial_soc=args.initial_soc, capacity_ah=capacity,
+        coulombic_efficiency=1.0 if eta is None else eta, role="validate",
+        measured_temperature_c=measured_t, source=str(path), _csv_rows=True,
+    )
+    return test, ocv, has_v
+
+
+def _write_simulation(path: Path, test, sim, measured: bool, measured_temperature: bool) -> None:
+    v = np.asarray(sim.voltage_v)
+    cols = {"time_s": test.time_s, "current_a": test.current_a, "voltage_v": v,
+            "overvoltage_v": np.asarray(sim.overvoltage_v), "soc": sim.soc}
+    if measured:
+        cols.update(measured_voltage_v=test.voltage_v, error_v=v - test.voltage_v)
+    if measured_temperature:
+        cols["temperature_c"] = sim.temperature_c
+    body = "\n".join(",".join(format(float(x), ".10g") for x in row) for row in zip(*cols.values()))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(",".join(cols) + "\n" + body + "\n")
+
+
+def cmd_simulate(args) -> int:
+    from .campaign import load_campaign
+    from .errors import LpvjaxError
+    from .pipeline import campaign_ocv
+    from .serialization import load_model
+    from .simulate import simulate
+
+    model, _ = load_model(args.model)
+    src = Path(args.source)
+    is_campaign = src.is_dir() or src.suffix == ".json"
+    if not is_campaign and not src.is_file():
+        raise LpvjaxError(f"{src}: not found; give a campaign folder (with campaign.json) or a profile CSV.")
+    if is_campaign:
+        given = [o for o, v in (("--temperature", args.temperature), ("--initial-soc", args.initial_soc),
+                                ("--capacity", args.capacity), ("--ocv", args.ocv),
+                                ("--coulombic-efficiency", args.coulombic_efficiency)) if v is not None]
+        if given:
+            raise LpvjaxError(f"{', '.join(given)}: only for a profile CSV; a campaign's tests carry their own.")
+        campaign = load_campaign(src)
+        ocv = campaign_ocv(campaign)
+        runs = [(t, True) for t in _pick_tests(campaign, args.test)]
+    else:
+        if args.test is not None:
+            raise LpvjaxError(f"--test: only for a campaign folder; {src} is a single profile.")
+        test, ocv, has_v = _read_profile(args)
+        runs = [(test, has_v)]
+    out = Path(args.output) if args.output else None
+    if out is None and not any(m for _, m in runs):
+        raise LpvjaxError(f"{src}: has no measured voltage_v to compare with, so give -o out.csv for the simulation.")
+    if out is not None and len(runs) > 1 and out.suffix == ".csv":
+        raise LpvjaxError(f"-o {out}: {len(runs)} tests give one CSV each; name a folder, or pick one with --test.")
+    targets = [None] * len(runs) if out is None else [
+        out / _test_name(t) if len(runs) > 1 or out.is_dir() else out for t, _ in runs]
+    for (test, _), path in zip(runs, targets):
+        if path is not None and path.resolve() == Path(test.source).resolve():
+            raise LpvjaxError(f"-o {out}: would overwrite the input {test.source}; write elsewhere.")
+    rows = []
+    for (test, measured), path in zip(runs, targets):
+        _say(f"simulating {_test_name(test)} ({test.n_samples} samples, {test.temperature_c:g} degC) ...")
+        sim = simulate(model, test, ocv, use_measured_temperature=args.use_measured_temperature,
+                       extrapolate=args.extrapolate)
+        if path is not None:
+            _write_simulation(path, test, sim, measured, args.use_measured_temperature)
+            _say(f"wrote {path}")
+        if measured:
+            err = np.asarray(sim.voltage_v) - test.voltage_v
+            mid = (sim.soc >= 0.05) & (sim.soc <= 0.95)
+            rms_mid = f"{1e3 * np.sqrt(np.mean(err[mid] ** 2)):.2f}" if mid.any() else "-"
+            rows.append([_test_name(test), f"{test.temperature_c:g}", f"{1e3 * np.sqrt(np.mean(err ** 2)):.2f}",
+                         rms_mid, f"{1e3 * np.max(np.abs(err)):.2f}"])
+    if rows:
+        _print_table(rows, ["file", "T/degC", "RMS/mV", "RMS 5-95% SoC/mV", "max |error|/mV"])
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------
 # demo
 
 
 def cmd_demo(args) -> int:
     from .campaign import load_campaign
-    from .pipeline import fit_campaign, validate_campaign
+    from .pipeline import RMS_TABLE_HEADER, fit_campaign, rms_table, validate_campaign
     from .serialization import save_model
     from .synthetic import write_campaign
 
@@ -207,15 +353,7 @@ def cmd_demo(args) -> int:
     before, after = validate_campaign(fit.model, campaign), validate_campaign(refined, campaign)
     stages.append(("validation simulation (both models)", time.perf_counter() - t0))
     print("\nopen-loop RMS voltage error in mV (Hu & Yurkovich Table 1 layout; noise level 1 mV):")
-    rows = []
-    for temp in campaign.temperatures:
-        cell = []
-        for role in ("fit", "validate"):
-            for scores in (before, after):
-                v = [x.rms_mv for x in scores if x.temperature_c == temp and x.role == role]
-                cell.append(f"{v[0]:.3f}" if v else "-")
-        rows.append([f"{temp:g}", *cell])
-    _print_table(rows, ["T/degC", "fit: subspace", "fit: refined", "validation: subspace", "validation: refined"])
+    _print_table(_format_rms_rows(rms_table(before, after, campaign.temperatures)), list(RMS_TABLE_HEADER))
 
     t0 = time.perf_counter()
     from . import plots
@@ -246,63 +384,142 @@ def cmd_demo(args) -> int:
 # --------------------------------------------------------------------------
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="lpvjax", description="LPV battery models from cycler data.")
-    p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
-    sub = p.add_subparsers(dest="command", required=True)
+EXIT_CODES = ("exit codes: 0 success, 1 a fit or computation failed, 2 bad input (a file,\n"
+              "column, option or value to fix). Errors print one line; --debug shows the\n"
+              "traceback.")
 
-    d = sub.add_parser(
-        "demo", help="run the method end to end on the built-in synthetic campaign",
-        description="Generate the built-in synthetic A123-like campaign, identify every temperature, "
-        "refine jointly, and validate both models.",
-        epilog="example: lpvjax demo -o lpvjax-demo",
+
+def _epilog(*examples: str) -> str:
+    """Help epilog: the examples (``# comment`` lines allowed), then the exit codes."""
+    return "examples:\n" + "\n".join(f"  {e}" for e in examples) + "\n\n" + EXIT_CODES
+
+
+def build_parser() -> argparse.ArgumentParser:
+    raw = argparse.RawDescriptionHelpFormatter
+    p = argparse.ArgumentParser(
+        prog="lpvjax", formatter_class=raw,
+        description="LPV battery models from cycler data (Hu & Yurkovich 2011): subspace\n"
+        "identification per temperature, interpolation over temperature, joint\n"
+        "refinement, validation and simulation. 'lpvjax COMMAND --help' shows each\n"
+        "command's options and examples.",
+        epilog=_epilog("lpvjax demo", "lpvjax fit data/my_cell -o model.json",
+                       "lpvjax --debug validate model.json data/my_cell"),
     )
-    d.add_argument("-o", "--output", default="lpvjax-demo", help="folder for the campaign, models and figures")
-    d.add_argument("--seed", type=int, default=0, help="seed of the synthetic campaign")
+    p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    # --debug is accepted after the command too; SUPPRESS keeps an absent one from overriding the global flag
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def command(name: str, help: str, description: str, *examples: str) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=help, description=description, epilog=_epilog(*examples),
+                              formatter_class=raw, parents=[common])
+
+    d = command(
+        "demo", "run the method end to end on the built-in synthetic campaign",
+        "Generate the built-in synthetic A123-like campaign (known truth, 1 mV noise),\n"
+        "identify every temperature, refine jointly, validate both models and print a\n"
+        "table in the layout of the paper's Table 1. The campaign, both models and the\n"
+        "figures go to the output folder.",
+        "lpvjax demo                          # writes ./lpvjax-demo/",
+        "lpvjax demo -o /tmp/demo --order 2   # fix the order instead of choosing it",
+    )
+    d.add_argument("-o", "--output", metavar="FOLDER", default="lpvjax-demo",
+                   help="folder for the campaign, models and figures (default lpvjax-demo)")
+    d.add_argument("--seed", type=int, default=0, help="seed of the synthetic campaign (default 0)")
     d.add_argument("--order", type=int, default=None, help="fix the model order (default: from singular values)")
     d.add_argument("--max-steps", type=int, default=100, help="Levenberg-Marquardt step budget of the refinement")
     d.set_defaults(func=cmd_demo)
 
-    f = sub.add_parser(
-        "fit", help="identify every temperature of a campaign", description="Subspace identification of "
-        "every temperature of a campaign (datasets with role 'fit'), interpolated over temperature.",
-        epilog="example: lpvjax fit data/my_cell --max-order 4 --soc-knots 0.1,0.3,0.5,0.7,0.9 -o model.json",
+    f = command(
+        "fit", "identify every temperature of a campaign",
+        "Subspace identification of every temperature of a campaign (datasets with role\n"
+        "'fit') with one common order, interpolated over temperature into one model file.\n"
+        "Progress goes to stderr; the per-temperature table (order, time constants, R0,\n"
+        "RMS) goes to stdout.",
+        "lpvjax fit data/my_cell -o model.json",
+        "lpvjax fit data/my_cell --max-order 4 --soc-knots 0.1,0.3,0.5,0.7,0.9 \\",
+        "    -o model.json",
+        "lpvjax fit data/my_cell --order 2 --refine -o refined.json   # + joint refinement",
     )
     f.add_argument("campaign", help="campaign folder (with campaign.json)")
     g = f.add_mutually_exclusive_group()
     g.add_argument("--order", type=int, help="model order (number of RC branches)")
-    g.add_argument("--max-order", type=int, default=6, help="largest order the singular-value gap may choose")
+    g.add_argument("--max-order", type=int, default=6, help="largest order the singular values may choose (default 6)")
     f.add_argument("--soc-knots", type=_knots, default=None, help="comma-separated SoC knots (default: every 10%%)")
     f.add_argument("--order-rule", choices=("noise-floor", "gap", "threshold"), default="noise-floor",
                    help="how --max-order picks the order from the singular values (default noise-floor)")
     f.add_argument("--period", type=float, default=1.0, help="identification sampling period in s (default 1)")
     f.add_argument("--block-rows", type=int, default=40, help="subspace block rows i (default 40)")
-    f.add_argument("--method", choices=("n4sid", "moesp"), default="n4sid")
+    f.add_argument("--method", choices=("n4sid", "moesp"), default="n4sid", help="subspace method (default n4sid)")
     f.add_argument("--refine", action="store_true", help="refine all temperatures jointly after identification")
     f.add_argument("--max-steps", type=int, default=100, help="Levenberg-Marquardt step budget for --refine")
-    f.add_argument("-o", "--output", required=True, help="model file to write (JSON)")
+    f.add_argument("-o", "--output", metavar="MODEL_JSON", required=True, help="model file to write (JSON)")
     f.set_defaults(func=cmd_fit)
 
-    v = sub.add_parser(
-        "validate", help="RMS error of a model on every test of a campaign",
-        description="Simulate every fit/validate test of a campaign from its initial SoC and a zero state.",
-        epilog="example: lpvjax validate model.json data/my_cell --json",
+    v = command(
+        "validate", "RMS error of a model on every test of a campaign",
+        "Simulate every fit/validate test of a campaign from its initial SoC and a zero\n"
+        "state, and print the RMS voltage error of each, over the whole test and over\n"
+        "SoC 5-95 %.",
+        "lpvjax validate model.json data/my_cell",
+        "lpvjax validate model.json data/my_cell --json > scores.json",
     )
     v.add_argument("model", help="model file written by lpvjax fit")
     v.add_argument("campaign", help="campaign folder")
     v.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    v.add_argument("--extrapolate", action="store_true", help="allow temperatures outside the model's range")
+    v.add_argument("--extrapolate", action="store_true",
+                   help="allow temperatures and SoC outside the model's identified range")
     v.set_defaults(func=cmd_validate)
 
-    pl = sub.add_parser(
-        "plot", help="figures of a model on a campaign",
-        description="Write PNG figures: time constants and R0 surfaces of the model, R0 vs SoC per "
-        "temperature, measured vs simulated voltage of every fit/validate test, RMS per test.",
-        epilog="example: lpvjax plot model.json data/my_cell -o figures/",
+    s = command(
+        "simulate", "simulate a model on a campaign test or a current profile, write the voltage",
+        "Simulate a saved model from a zero state and write a CSV with time_s, current_a,\n"
+        "voltage_v (simulated), overvoltage_v and soc; where the data have a measured\n"
+        "voltage, also measured_voltage_v and error_v (simulated - measured), and print\n"
+        "the RMS error.\n\n"
+        "CAMPAIGN_OR_CSV is either\n"
+        "  a campaign folder: the test named by --test, or every fit/validate test (then\n"
+        "    -o names a folder that gets one CSV per test), or\n"
+        "  a current-profile CSV with columns time_s, current_a and optionally voltage_v\n"
+        "    and temperature_c (DATA_FORMAT.md); it needs --ocv, --initial-soc,\n"
+        "    --temperature (or --use-measured-temperature) and --capacity (unless --ocv\n"
+        "    names a campaign, whose capacity is then used).",
+        "lpvjax simulate model.json data/my_cell --test pulse_25C.csv -o sim.csv",
+        "lpvjax simulate model.json data/my_cell -o sims/            # every fit/validate test",
+        "lpvjax simulate model.json profile.csv --ocv data/my_cell \\",
+        "    --temperature 25 --initial-soc 0.9 -o sim.csv",
+        "lpvjax simulate model.json profile.csv --ocv ocv.csv --capacity 2.3 \\",
+        "    --initial-soc 0.8 --use-measured-temperature -o sim.csv",
+    )
+    s.add_argument("model", help="model file written by lpvjax fit")
+    s.add_argument("source", metavar="CAMPAIGN_OR_CSV", help="campaign folder, or a current-profile CSV")
+    s.add_argument("--test", metavar="FILE", help="the campaign test to simulate (file name, e.g. pulse_25C.csv)")
+    s.add_argument("-o", "--output", metavar="CSV_OR_FOLDER",
+                   help="CSV to write (a folder when several tests are simulated)")
+    s.add_argument("--extrapolate", action="store_true",
+                   help="allow temperatures and SoC outside the model's identified range")
+    s.add_argument("--use-measured-temperature", action="store_true",
+                   help="evaluate the model at the measured temperature_c column instead of the soak temperature")
+    pg = s.add_argument_group("profile CSV only")
+    pg.add_argument("--ocv", metavar="CSV_OR_CAMPAIGN",
+                    help="OCV table (ocv.csv), or a campaign folder to take its OCV table and capacity")
+    pg.add_argument("--temperature", type=float, metavar="DEGC", help="temperature of the profile (degC)")
+    pg.add_argument("--initial-soc", type=float, metavar="Z", help="SoC at the first sample (fraction, 0..1)")
+    pg.add_argument("--capacity", type=float, metavar="AH", help="capacity for coulomb counting (Ah)")
+    pg.add_argument("--coulombic-efficiency", type=float, metavar="ETA", help="charging efficiency (default 1, or the campaign's)")
+    s.set_defaults(func=cmd_simulate)
+
+    pl = command(
+        "plot", "figures of a model on a campaign",
+        "Write PNG figures: time constants and R0 surfaces of the model, R0 vs SoC per\n"
+        "temperature, measured vs simulated voltage of every fit/validate test, RMS per\n"
+        "test. The paths written are printed, one a line.",
+        "lpvjax plot model.json data/my_cell -o figures/",
     )
     pl.add_argument("model", help="model file written by lpvjax fit")
     pl.add_argument("campaign", help="campaign folder")
-    pl.add_argument("-o", "--output", default="figures", help="folder for the PNG files (default: figures)")
+    pl.add_argument("-o", "--output", metavar="FOLDER", default="figures", help="folder for the PNG files (default figures)")
     pl.set_defaults(func=cmd_plot)
     return p
 

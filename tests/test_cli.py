@@ -1,7 +1,8 @@
-"""Command line: fit, validate (--json), exit codes, errors without tracebacks."""
+"""Command line: fit, validate (--json), simulate, help texts, exit codes, errors without tracebacks."""
 
 import json
 
+import numpy as np
 import pytest
 
 from lpvjax.cli import main
@@ -86,3 +87,113 @@ def test_plot_writes_figures(small_campaign, fitted, tmp_path, capsys):
     assert {"time_constants.png", "rms.png", "r0_surface_charge.png", "r0_vs_soc_15C.png",
             "voltage_pulse_35C.png"} <= names
     assert all((out / n).stat().st_size > 5000 for n in names)
+
+
+def _read_csv(path):
+    header = path.read_text().splitlines()[0].split(",")
+    return header, np.loadtxt(path, delimiter=",", skiprows=1)
+
+
+def test_simulate_campaign_test_writes_csv(small_campaign, fitted, tmp_path, capsys):
+    out = tmp_path / "sim.csv"
+    assert main(["simulate", str(fitted), str(small_campaign), "--test", "pulse_15C.csv", "-o", str(out)]) == 0
+    cap = capsys.readouterr()
+    assert "RMS/mV" in cap.out and "pulse_15C.csv" in cap.out and f"wrote {out}" in cap.err
+    rms = float(cap.out.splitlines()[-1].split()[2])
+    assert 0.5 < rms < 3.0  # 1 mV noise
+    header, data = _read_csv(out)
+    assert header == ["time_s", "current_a", "voltage_v", "overvoltage_v", "soc", "measured_voltage_v", "error_v"]
+    err = data[:, 2] - data[:, 5]
+    np.testing.assert_allclose(data[:, 6], err, atol=1e-8)
+    assert abs(1e3 * np.sqrt(np.mean(err**2)) - rms) < 0.01  # the printed RMS is the file's
+    assert data[0, 4] == pytest.approx(0.9)
+
+    folder = tmp_path / "all"  # every fit/validate test, one CSV each
+    assert main(["simulate", str(fitted), str(small_campaign), "-o", str(folder)]) == 0
+    assert {f.name for f in folder.iterdir()} == {"step_15C.csv", "step_35C.csv", "pulse_15C.csv", "pulse_35C.csv"}
+    assert main(["simulate", str(fitted), str(small_campaign), "-o", str(small_campaign)]) == 2
+    assert "would overwrite the input" in capsys.readouterr().err
+
+
+def test_simulate_unknown_test_lists_available(small_campaign, fitted, capsys):
+    assert main(["simulate", str(fitted), str(small_campaign), "--test", "pulse_25C.csv"]) == 2
+    err = capsys.readouterr().err
+    assert "no test named 'pulse_25C.csv'" in err and "step_15C.csv" in err and "pulse_35C.csv" in err
+    assert "Traceback" not in err
+
+
+def test_simulate_profile_csv(small_campaign, fitted, tmp_path, capsys):
+    header, data = _read_csv(small_campaign / "pulse_35C.csv")
+    t, i, v = (data[:, header.index(c)] for c in ("time_s", "current_a", "voltage_v"))
+    profile = tmp_path / "profile.csv"
+    np.savetxt(profile, np.c_[t, i], delimiter=",", header="time_s,current_a", comments="", fmt="%.10g")
+    out = tmp_path / "p.csv"
+    args = ["simulate", str(fitted), str(profile), "--ocv", str(small_campaign), "--initial-soc", "0.9"]
+    assert main([*args, "--temperature", "35", "-o", str(out)]) == 0
+    h, sim = _read_csv(out)
+    assert h == ["time_s", "current_a", "voltage_v", "overvoltage_v", "soc"]  # nothing measured to compare
+    assert 1e3 * np.sqrt(np.mean((sim[:, 2] - v) ** 2)) < 3.0
+    capsys.readouterr()
+    assert main(args) == 2  # no temperature
+    assert "--temperature" in capsys.readouterr().err
+    assert main([*args, "--temperature", "35"]) == 2  # no voltage and no -o: nothing to show
+    assert "give -o" in capsys.readouterr().err
+    assert main(["simulate", str(fitted), str(profile), "--temperature", "35", "--initial-soc", "0.9"]) == 2
+    assert "--ocv" in capsys.readouterr().err
+    assert main([*args, "--temperature", "5", "-o", str(out)]) == 2  # outside [15, 35] degC
+    assert "--extrapolate" in capsys.readouterr().err
+
+
+def test_simulate_bad_csv_exit_2(small_campaign, fitted, tmp_path, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time,current_a\n0,0\n1,1\n")
+    args = ["simulate", str(fitted), str(bad), "--ocv", str(small_campaign), "--temperature", "25",
+            "--initial-soc", "0.5", "-o", str(tmp_path / "o.csv")]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "required column 'time_s' is missing (found 'time'" in err and "Traceback" not in err
+    bad.write_text("time_s,current_a\n0,0\n1,x\n")
+    assert main(args) == 2
+    assert "column 'current_a', line 3" in capsys.readouterr().err
+    assert main(["simulate", str(fitted), str(tmp_path / "none.csv")]) == 2
+    assert "not found" in capsys.readouterr().err
+    assert main(["simulate", str(fitted), str(small_campaign), "--temperature", "25"]) == 2
+    assert "only for a profile CSV" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", [None, "demo", "fit", "validate", "simulate", "plot"])
+def test_help_has_examples_and_exit_codes(command, capsys):
+    with pytest.raises(SystemExit) as e:
+        main([command, "--help"] if command else ["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert "examples:\n  lpvjax" in out  # the raw formatter keeps the example lines
+    assert f"lpvjax {command}" in out if command else True
+    assert "exit codes: 0 success, 1" in out and "2 bad input" in out
+
+
+def test_debug_after_the_command(tmp_path, capsys):
+    assert main(["validate", str(tmp_path / "m.json"), str(tmp_path), "--debug"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "model file not found" in err
+    assert main(["validate", str(tmp_path / "m.json"), str(tmp_path)]) == 2
+    assert "Traceback" not in capsys.readouterr().err
+
+
+def test_rms_table():
+    from lpvjax.pipeline import RMS_TABLE_HEADER, TestScore, rms_table
+
+    def score(file, role, temp, rms):
+        return TestScore(file, role, temp, rms, rms + 0.5)
+
+    before = [score("s5", "fit", 5.0, 2.0), score("s25", "fit", 25.0, 1.5), score("p25", "validate", 25.0, 3.0),
+              score("d25", "validate", 25.0, 4.0)]
+    after = [score(s.file, s.role, s.temperature_c, s.rms_mv / 2) for s in before]
+    rows = rms_table(before, after)
+    assert len(RMS_TABLE_HEADER) == 5
+    assert rows[0] == (5.0, 2.0, 1.0, None, None)
+    t, fb, fa, vb, va = rows[1]
+    assert (t, fb, fa) == (25.0, 1.5, 0.75)
+    assert vb == pytest.approx(np.sqrt((9 + 16) / 2)) and va == pytest.approx(vb / 2)  # quadratic mean
+    assert rms_table(before, after, [25.0, 45.0])[1] == (45.0, None, None, None, None)
+    assert rms_table(before, after, [5.0], field="rms_mv_soc_5_95")[0][1:3] == (2.5, 1.5)
