@@ -125,7 +125,7 @@ def scipy_peer(args) -> None:
     from jax.flatten_util import ravel_pytree
     from scipy.optimize import least_squares
 
-    from lpvjax.refine import _Problem, _problem_residuals, make_batch, to_params
+    from lpvjax.refine import _problem_residuals, make_batch, make_problem, to_params
 
     campaign = make_campaign(seed=args.seed, noise_std=1e-3)
     fit = fit_campaign(campaign, order=2, block_rows=args.block_rows)
@@ -136,8 +136,8 @@ def scipy_peer(args) -> None:
     # scipy on the same residual function and Jacobian
     p0 = to_params(fit.model, len(tests))
     flat0, unravel = ravel_pytree(p0)
-    prob = _Problem(make_batch(tests, campaign.ocv, None, False, fit.model), jnp.asarray(args.smooth),
-                    jnp.asarray(args.smooth), jnp.asarray(1.0))
+    _, prob = make_problem(p0, make_batch(tests, campaign.ocv, None, False, fit.model), campaign.ocv,
+                           smooth_soc=args.smooth, smooth_temperature=args.smooth)
     fun = jax.jit(lambda v: _problem_residuals(unravel(v), prob))
     jac = jax.jit(jax.jacfwd(lambda v: _problem_residuals(unravel(v), prob)))
     t0 = time.perf_counter()

@@ -6,14 +6,18 @@ For one test at one temperature the LPV over-voltage is, with node basis
     x_k[t+1] = lam_k[t] x_k[t] + (1 - lam_k[t]) i_t <h_t, Rn_k>,   lam_k[t] = exp(-dt_t / tau_k)
     y[t]     = -sum_k x_k[t] - i_t <h_t, R0n>
 
-The parameters are ``theta = (log_tau (n,), Rn (n, 2, s+1), R0n (2, s+1), x0 (n,))``.
+The parameters are ``theta = (log_tau (n,), Rn (n, 2, s+1), R0n (2, s+1), x0 (n,))``,
+optionally with a fifth entry ``dlt (N, n)``: per-sample shifts of the log
+time constants (``tau_k[t] = exp(log_tau_k + dlt[t, k])``, e.g. SoC-dependent
+time constants, :mod:`lpvjax.effects`).
 Its Jacobian follows from the sensitivity recursions, run in the same scan:
 
     dx_k/dRn_k  : Q[t+1] = lam Q[t] + (1 - lam) i_t h_t
     dx_k/dlogtau: s[t+1] = lam s[t] + lam (dt / tau) (x[t] - i_t <h_t, Rn_k>)
     dx_k/dx0_k  : p[t+1] = lam p[t],   p[0] = 1
 
-so a forward-mode Jacobian costs one scan with a carry of n (2 (s+1) + 3)
+and, for a tangent ``ddlt`` of the shifts, ``u[t+1] = lam u[t] + dlam[t] (x[t] - i_t r[t]) ddlt[t]``
+(one more linear scan, run per tangent), so a forward-mode Jacobian costs one scan with a carry of n (2 (s+1) + 3)
 numbers instead of one scan per parameter.  The JVP is ``S @ dtheta`` with
 ``S`` from that scan: linear in the tangent, so it linearises and transposes
 like any JAX function.  (A ``custom_jvp``, not a ``custom_vjp``: forward-mode
@@ -32,9 +36,9 @@ Theta = tuple[Array, Array, Array, Array]
 
 
 def _scan(theta: Theta, dt: Array, current: Array, h: Array, with_sensitivity: bool):
-    log_tau, rn, r0n, x0 = theta
+    log_tau, rn, r0n, x0 = theta[:4]
     n = log_tau.shape[0]
-    tau = jnp.exp(log_tau)
+    tau = jnp.exp(log_tau if len(theta) == 4 else log_tau[None, :] + theta[4])  # (n,) or (N, n)
     lam = jnp.exp(-dt[:, None] / tau)  # (N, n)
     r_t = jnp.einsum("tds,kds->tk", h, rn)  # branch resistance at each sample (N, n)
     drive = (1.0 - lam) * current[:, None]
@@ -45,7 +49,7 @@ def _scan(theta: Theta, dt: Array, current: Array, h: Array, with_sensitivity: b
             return lk * x + dk * rk, x
 
         _, xs = jax.lax.scan(step, x0, (lam, drive, r_t))
-        return -xs.sum(1) - current * jnp.einsum("tds,ds->t", h, r0n), None
+        return -xs.sum(1) - current * jnp.einsum("tds,ds->t", h, r0n), None, None
 
     hflat = h.reshape(h.shape[0], -1)  # (N, 2(s+1))
     m2 = hflat.shape[1]
@@ -64,7 +68,19 @@ def _scan(theta: Theta, dt: Array, current: Array, h: Array, with_sensitivity: b
     _, (xs, qs, ss, ps) = jax.lax.scan(step, init, (lam, drive, r_t, dlam, hflat, current))
     y = -xs.sum(1) - current * (hflat @ r0n.ravel())
     sens = jnp.concatenate([-ss, -qs.reshape(qs.shape[0], -1), -current[:, None] * hflat, -ps], axis=1)
-    return y, sens
+    shift_gain = dlam * (xs - current[:, None] * r_t)  # d x[t+1] / d dlt[t]  (N, n)
+    return y, sens, (lam, shift_gain)
+
+
+def _shift_tangent(lam: Array, gain: Array, ddlt: Array) -> Array:
+    """Output tangent of a log-tau shift tangent ``ddlt`` (N, n): ``-sum_k u_k`` (see module doc)."""
+
+    def step(u, inp):
+        lk, gk = inp
+        return lk * u + gk, u
+
+    _, us = jax.lax.scan(step, jnp.zeros(lam.shape[1]), (lam, gain * ddlt))
+    return -us.sum(1)
 
 
 @jax.custom_jvp
@@ -77,9 +93,12 @@ def isothermal_response(theta: Theta, dt: Float[Array, " N"], current: Float[Arr
 def _isothermal_response_jvp(primals, tangents):
     theta, dt, current, h = primals
     dtheta = tangents[0]
-    y, sens = _scan(theta, dt, current, h, with_sensitivity=True)
-    flat = jnp.concatenate([t.ravel() for t in dtheta])
-    return y, sens @ flat
+    y, sens, (lam, gain) = _scan(theta, dt, current, h, with_sensitivity=True)
+    flat = jnp.concatenate([t.ravel() for t in dtheta[:4]])
+    dy = sens @ flat
+    if len(theta) == 5:
+        dy = dy + _shift_tangent(lam, gain, dtheta[4])
+    return y, dy
 
 
 def node_basis(z: Array, current: Array, m_inv: Array, knots: Array) -> Float[Array, "N 2 s1"]:

@@ -14,7 +14,10 @@ Parameters, chosen so that the model stays physical by construction:
   knot and direction; the resistance is linear between nodes, constant below
   the first, so it is positive everywhere;
 - ``x0[e, k]``: each test's initial branch voltages (optional), in units of
-  10 mV.
+  10 mV;
+- ``effects``: the parameters of an :class:`~lpvjax.effects.ExtendedModel`'s
+  effects (hysteresis, a slow branch, ...), in their own scaled units, fitted
+  jointly with the base model (or alone, ``fit_base=False``).
 
 The cost is ``mean over samples of (error / 1 mV)^2`` (so it reads as a
 squared RMS in mV) plus optional smoothness penalties on the second
@@ -38,6 +41,7 @@ import optimistix as optx
 from jaxtyping import Array, Float
 
 from .data import Test, soc
+from .effects import Effect, ExtendedModel, Signals, response, split_model
 from .errors import LpvjaxError
 from .model import LPVModel, check_soc, check_temperatures, node_matrix, nodes_to_coef, temperature_weights
 from .ocv import OCVTable, check_coverage
@@ -56,6 +60,7 @@ class RefineParams(eqx.Module):
     log_r: Float[Array, "n_T n 2 s1"]
     log_r0: Float[Array, "n_T 2 s1"]
     x0: Float[Array, "n_e n"]
+    effects: tuple[Effect, ...] = ()
 
 
 def _log_nodes(coef: np.ndarray, M: np.ndarray, what: str, warn: list[str]) -> np.ndarray:
@@ -73,21 +78,24 @@ def _log_nodes(coef: np.ndarray, M: np.ndarray, what: str, warn: list[str]) -> n
     return np.log(vals)
 
 
-def to_params(model: LPVModel, n_tests: int, warn: list[str] | None = None) -> RefineParams:
-    """Parameters of ``model`` (resistances at the SoC nodes), with zero initial states."""
+def to_params(model: LPVModel | ExtendedModel, n_tests: int, warn: list[str] | None = None) -> RefineParams:
+    """Parameters of ``model`` (resistances at the SoC nodes, its effects), with zero initial states."""
     warn = [] if warn is None else warn
+    model, effects = split_model(model)
     M = node_matrix(np.asarray(model.knots))
     return RefineParams(
         jnp.asarray(model.log_tau),
         jnp.asarray(_log_nodes(np.asarray(model.r_coef), M, "R_k", warn)),
         jnp.asarray(_log_nodes(np.asarray(model.r0_coef), M, "R0", warn)),
         jnp.zeros((n_tests, model.order)),
+        tuple(effects),
     )
 
 
-def to_model(params: RefineParams, template: LPVModel) -> LPVModel:
-    """The :class:`LPVModel` of ``params`` (grid, knots and interpolation from ``template``)."""
-    return LPVModel(
+def to_model(params: RefineParams, template: LPVModel | ExtendedModel) -> LPVModel | ExtendedModel:
+    """The model of ``params`` (grid, knots and interpolation from ``template``); extended if it has effects."""
+    template, _ = split_model(template)
+    base = LPVModel(
         template.temperatures_c,
         template.knots,
         params.log_tau,
@@ -96,13 +104,15 @@ def to_model(params: RefineParams, template: LPVModel) -> LPVModel:
         template.interpolation,
         template.soc_range,
     )
+    return ExtendedModel(base, tuple(params.effects)) if params.effects else base
 
 
 class Batch(eqx.Module):
     """Tests padded to one length for ``vmap``: arrays (n_tests, N_max), mask 1 on real samples.
 
     ``h`` is the node basis of each sample (n_tests, N_max, 2, s+1);
-    ``t_index``/``t_weight`` place each test's temperature on the model's grid."""
+    ``t_index``/``t_weight`` place each test's temperature on the model's grid;
+    the other per-test fields are those of :class:`~lpvjax.effects.Signals`."""
 
     dt: Array
     current: Array
@@ -112,19 +122,44 @@ class Batch(eqx.Module):
     h: Array
     t_index: Array
     t_weight: Array
+    z: Array
+    elapsed: Array
+    temperature_c: Array
+    initial_soc: Array
+    capacity_ah: Array
+    coulombic_efficiency: Array
+    dlogr_dt: Array
     log_interpolation: bool = eqx.field(static=True)
     n_samples: np.ndarray
     sources: tuple[str, ...] = eqx.field(static=True)
 
 
+def _dlogr_dt(model: LPVModel, temperature_c: float) -> float:
+    """``-d ln R_dc / dT`` (1/K) of ``model`` at SoC 0.5 on discharge (0 where R_dc is not positive)."""
+    r = []
+    for temp in (temperature_c - 0.5, temperature_c + 0.5):
+        r0, rk, _ = model.resistances(jnp.asarray(0.5), jnp.asarray(temp), 1, extrapolate=True)
+        r.append(float(r0) + float(jnp.sum(rk)))
+    return float(-(np.log(r[1]) - np.log(r[0]))) if min(r) > 0 else 0.0
+
+
 def make_batch(
-    tests: Sequence[Test], ocv: OCVTable, weights: Sequence[float] | None, extrapolate: bool, model: LPVModel
+    tests: Sequence[Test],
+    ocv: OCVTable,
+    weights: Sequence[float] | None,
+    extrapolate: bool,
+    model: LPVModel | ExtendedModel,
+    pad_multiple: int = 1,
 ) -> Batch:
-    """Stack tests (zero current, mask 0 past their end) with their measured over-voltage."""
-    n_max = max(t.n_samples for t in tests)
+    """Stack tests (zero current, mask 0 past their end) with their measured over-voltage.
+
+    The common length is the longest test's, rounded up to a multiple of ``pad_multiple``
+    (so that batches of other lengths share compiled programs)."""
+    model, _ = split_model(model)
+    n_max = -(-max(t.n_samples for t in tests) // pad_multiple) * pad_multiple
     if weights is not None and len(weights) != len(tests):
         raise LpvjaxError(f"weights has {len(weights)} entries for {len(tests)} tests; give one per test.")
-    rows = {k: np.zeros((len(tests), n_max)) for k in ("dt", "current", "z", "y", "mask")}
+    rows = {k: np.zeros((len(tests), n_max)) for k in ("dt", "current", "z", "y", "mask", "elapsed")}
     for e, t in enumerate(tests):
         n = t.n_samples
         z = soc(t)
@@ -138,6 +173,8 @@ def make_batch(
         rows["z"][e, :n] = z
         rows["y"][e, :n] = t.voltage_v - np.asarray(ocv(z, temp, extrapolate=extrapolate))
         rows["mask"][e, :n] = 1.0
+        rows["elapsed"][e] = t.time_s[-1] - t.time_s[0]
+        rows["elapsed"][e, :n] = t.time_s - t.time_s[0]
     w = np.ones(len(tests)) if weights is None else np.asarray(weights, float)
     if np.any(~np.isfinite(w)) or np.any(w < 0):
         raise LpvjaxError(f"weights {w.tolist()} must be finite and non-negative.")
@@ -146,6 +183,7 @@ def make_batch(
     h = jax.vmap(node_basis, in_axes=(0, 0, None, None))(
         jnp.asarray(rows["z"]), jnp.asarray(rows["current"]), m_inv, jnp.asarray(knots))
     temps = np.array([t.temperature_c for t in tests])
+    slopes = {temp: _dlogr_dt(model, temp) for temp in set(temps.tolist())}
     if np.asarray(model.temperatures_c).size == 1:
         t_index, t_weight = np.zeros(len(tests), int), np.zeros(len(tests))
     else:
@@ -159,6 +197,13 @@ def make_batch(
         h=h,
         t_index=jnp.asarray(t_index),
         t_weight=jnp.asarray(t_weight),
+        z=jnp.asarray(rows["z"]),
+        elapsed=jnp.asarray(rows["elapsed"]),
+        temperature_c=jnp.asarray(temps, jnp.float64),
+        initial_soc=jnp.asarray([float(t.initial_soc) for t in tests]),
+        capacity_ah=jnp.asarray([float(t.capacity_ah) for t in tests]),
+        coulombic_efficiency=jnp.asarray([float(t.coulombic_efficiency) for t in tests]),
+        dlogr_dt=jnp.asarray([slopes[temp] for temp in temps.tolist()]),
         log_interpolation=model.interpolation == "arrhenius",
         n_samples=np.array([t.n_samples for t in tests]),
         sources=tuple(t.source for t in tests),
@@ -192,15 +237,32 @@ def local_parameters(params: RefineParams, batch: Batch) -> tuple[Array, Array, 
     return lerp(params.log_tau, w), r, r0, params.x0 * _X0_SCALE
 
 
+def signals(batch: Batch) -> Signals:
+    """The batch's per-test :class:`~lpvjax.effects.Signals` (leading axis: tests)."""
+    b = batch
+    return Signals(b.dt, b.current, b.z, b.elapsed, b.h, b.mask, b.temperature_c, b.initial_soc, b.capacity_ah,
+                   b.coulombic_efficiency, b.t_index, b.t_weight, b.dlogr_dt)
+
+
+def batch_response(params: RefineParams, batch: Batch, ocv: OCVTable) -> Float[Array, "n_e N"]:
+    """Predicted over-voltage (V) of every test of ``batch`` (base model and effects)."""
+    theta = local_parameters(params, batch)
+    if not params.effects:
+        return jax.vmap(isothermal_response)(theta, batch.dt, batch.current, batch.h)
+    return jax.vmap(response, in_axes=(0, 0, None, None))(theta, signals(batch), tuple(params.effects), ocv)
+
+
 def residuals(
     params: RefineParams,
     batch: Batch,
     smooth_soc: Array,
     smooth_temperature: Array,
+    ocv: OCVTable | None = None,
 ) -> Array:
-    """All residuals: per-sample errors (units of 1 mV, scaled by 1/sqrt(total samples)), penalties."""
-    theta = local_parameters(params, batch)
-    y_sim = jax.vmap(isothermal_response)(theta, batch.dt, batch.current, batch.h)
+    """All residuals: per-sample errors (units of 1 mV, scaled by 1/sqrt(total samples)), penalties.
+
+    ``ocv`` is needed only by effects that evaluate it (SoC drift)."""
+    y_sim = batch_response(params, batch, ocv)
     n_total = jnp.sum(batch.mask * (batch.weight[:, None] > 0))
     scale = jnp.sqrt(batch.weight)[:, None] * batch.mask / (_V_SCALE * jnp.sqrt(n_total))
     parts = [((y_sim - batch.y) * scale).ravel()]
@@ -243,26 +305,35 @@ class RefineResult(eqx.Module):
 
 
 class _Problem(eqx.Module):
-    """Everything the residual function needs besides the parameters."""
+    """Everything the residual function needs besides the free parameters.
+
+    ``frozen`` holds the parameters that are not fitted (``None`` where free);
+    the free ones are combined with it (``eqx.combine``)."""
 
     batch: Batch
     smooth_soc: Array
     smooth_temperature: Array
     x0_on: Array
+    ocv: OCVTable
+    frozen: RefineParams | None = None
 
 
-def _problem_residuals(params: RefineParams, prob: _Problem) -> Array:
-    params = eqx.tree_at(lambda q: q.x0, params, params.x0 * prob.x0_on)
-    return residuals(params, prob.batch, prob.smooth_soc, prob.smooth_temperature)
+def _full(free: RefineParams, prob: _Problem) -> RefineParams:
+    params = free if prob.frozen is None else eqx.combine(free, prob.frozen)
+    return eqx.tree_at(lambda q: q.x0, params, params.x0 * prob.x0_on)
+
+
+def _problem_residuals(free: RefineParams, prob: _Problem) -> Array:
+    return residuals(_full(free, prob), prob.batch, prob.smooth_soc, prob.smooth_temperature, prob.ocv)
 
 
 @eqx.filter_jit
-def _cost_and_rms(params: RefineParams, prob: _Problem) -> tuple[Array, Array]:
+def _cost_and_rms(free: RefineParams, prob: _Problem) -> tuple[Array, Array]:
     """Least-squares cost and the unweighted open-loop RMS error (mV) of every test."""
-    params = eqx.tree_at(lambda q: q.x0, params, params.x0 * prob.x0_on)
-    res = residuals(params, prob.batch, prob.smooth_soc, prob.smooth_temperature)
+    params = _full(free, prob)
+    res = residuals(params, prob.batch, prob.smooth_soc, prob.smooth_temperature, prob.ocv)
     b = prob.batch
-    y = jax.vmap(isothermal_response)(local_parameters(params, b), b.dt, b.current, b.h)
+    y = batch_response(params, b, prob.ocv)
     rms = 1e3 * jnp.sqrt(jnp.sum(((y - b.y) * b.mask) ** 2, axis=1) / jnp.sum(b.mask, axis=1))
     return jnp.sum(res**2), rms
 
@@ -290,8 +361,31 @@ def _solve(solver, params0: RefineParams, prob: _Problem, max_steps: int):
     )
 
 
+def make_problem(
+    params: RefineParams,
+    batch: Batch,
+    ocv: OCVTable,
+    *,
+    smooth_soc: float = 1e-3,
+    smooth_temperature: float = 1e-3,
+    fit_initial_state: bool = False,
+    fit_base: bool = True,
+) -> tuple[RefineParams, _Problem]:
+    """``(free parameters, problem)`` for :func:`_problem_residuals`: all of ``params`` free, or only
+    its effects (and initial states) when ``fit_base`` is False."""
+    if fit_base:
+        free, frozen = params, None
+    else:
+        spec = RefineParams(False, False, False, fit_initial_state,
+                            jax.tree.map(eqx.is_inexact_array, tuple(params.effects)))
+        free, frozen = eqx.partition(params, spec)
+    prob = _Problem(batch, jnp.asarray(float(smooth_soc)), jnp.asarray(float(smooth_temperature)),
+                    jnp.asarray(1.0 if fit_initial_state else 0.0), ocv, frozen)
+    return free, prob
+
+
 def refine(
-    model: LPVModel,
+    model: LPVModel | ExtendedModel,
     tests: Sequence[Test],
     ocv: OCVTable,
     *,
@@ -305,11 +399,13 @@ def refine(
     extrapolate: bool = False,
     interpolation: str | None = "arrhenius",
     progress: bool | Callable[[int, float], None] = False,
+    fit_base: bool = True,
 ) -> RefineResult:
     """Refine ``model`` on ``tests`` (all temperatures jointly) by Levenberg-Marquardt.
 
     Args:
-        model: the starting model (e.g. from :func:`~lpvjax.pipeline.fit_campaign`); unchanged.
+        model: the starting model (e.g. from :func:`~lpvjax.pipeline.fit_campaign`), plain or an
+            :class:`~lpvjax.effects.ExtendedModel` (its effects are fitted jointly); unchanged.
         tests: the tests to fit, at temperatures inside the model's grid.
         ocv: the OCV table.
         weights: one non-negative weight per test (default 1); 0 excludes a test.
@@ -333,21 +429,29 @@ def refine(
             which the log parameterisation guarantees, so a subspace model that
             fell back to linear interpolation becomes Arrhenius here.
         progress: True prints ``step``/``cost`` as it goes; a callable gets ``(step, cost)``.
+        fit_base: False keeps the base model fixed and fits only the effects (and the
+            initial states if asked): a few parameters, fast; how the discrepancy
+            workflow scores a candidate effect.
     """
     tests = list(tests)
     if not tests:
         raise LpvjaxError("refine: no tests given.")
-    check_temperatures(model, [t.temperature_c for t in tests], extrapolate=extrapolate, what="refine")
-    if interpolation is not None and interpolation != model.interpolation:
-        model = LPVModel(model.temperatures_c, model.knots, model.log_tau, model.r_coef, model.r0_coef,
-                         interpolation, model.soc_range)
+    base, effects = split_model(model)
+    check_temperatures(base, [t.temperature_c for t in tests], extrapolate=extrapolate, what="refine")
+    if not fit_base and not effects and not fit_initial_state:
+        raise LpvjaxError("refine: fit_base=False leaves nothing to fit; give an ExtendedModel with effects.")
+    if interpolation is not None and interpolation != base.interpolation:
+        base = LPVModel(base.temperatures_c, base.knots, base.log_tau, base.r_coef, base.r0_coef,
+                        interpolation, base.soc_range)
+    model = ExtendedModel(base, effects) if effects else base
     notes: list[str] = []
-    params0 = to_params(model, len(tests), notes)
+    params_all = to_params(model, len(tests), notes)
     for msg in notes:
         warnings.warn(msg, stacklevel=2)
     batch = make_batch(tests, ocv, weights, extrapolate, model)
-    prob = _Problem(batch, jnp.asarray(float(smooth_soc)), jnp.asarray(float(smooth_temperature)),
-                    jnp.asarray(1.0 if fit_initial_state else 0.0))
+    params0, prob = make_problem(params_all, batch, ocv, smooth_soc=smooth_soc,
+                                 smooth_temperature=smooth_temperature, fit_initial_state=fit_initial_state,
+                                 fit_base=fit_base)
     report = _print_progress if progress is True else (progress if callable(progress) else None)
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()),
                                      verbose=_verbose if report else False)
@@ -374,6 +478,7 @@ def refine(
         status = f"no-improvement ({status})"
         p_best, cost1, rms1 = params0, cost0, rms0
     seconds = time.perf_counter() - t0
+    p_best = p_best if prob.frozen is None else eqx.combine(p_best, prob.frozen)
     x0 = np.asarray(p_best.x0) * _X0_SCALE if fit_initial_state else np.zeros((len(tests), model.order))
     return RefineResult(
         to_model(p_best, model), x0, rms0, rms1, batch.sources, status, n_steps, cost0, cost1, seconds,

@@ -31,7 +31,8 @@ class Simulation(eqx.Module):
         time_s: sample times (s).
         voltage_v: simulated terminal voltage (V).
         overvoltage_v: simulated over-voltage ``V - OCV`` (V).
-        states_v: RC-branch voltages (V, positive on discharge), shape (N, n).
+        states_v: RC-branch voltages (V, positive on discharge), shape (N, n); shape (N, 0)
+            for an :class:`~lpvjax.effects.ExtendedModel` (its effects carry states of their own).
         soc: coulomb-counted SoC.
         temperature_c: temperature used at each sample (degC).
     """
@@ -116,13 +117,20 @@ def simulate(
 ) -> Simulation:
     """Simulate ``model`` on ``test`` (its current, time stamps and SoC) with OCV table ``ocv``.
 
-    The initial branch voltages ``x0`` (V) default to zero (a test that starts
-    after a long rest).  The temperature is the test's soak temperature, or
+    ``model`` is an :class:`~lpvjax.model.LPVModel` or an
+    :class:`~lpvjax.effects.ExtendedModel` (base model plus effects; simulated
+    at the test's soak temperature, through the same response that
+    :func:`lpvjax.refine` fits).  The initial branch voltages ``x0`` (V)
+    default to zero (a test that starts after a long rest).  The temperature is the test's soak temperature, or
     its measured temperature when ``use_measured_temperature`` (then it may
     vary in time).  Temperatures outside the model's grid, SoC outside the
     range the model was identified on, and SoC outside the OCV table are
     errors unless ``extrapolate``.
     """
+    from .effects import ExtendedModel
+
+    if isinstance(model, ExtendedModel):
+        return _simulate_extended(model, test, ocv, x0, use_measured_temperature, extrapolate)
     z = soc(test)
     if use_measured_temperature:
         if test.measured_temperature_c is None:
@@ -144,3 +152,32 @@ def simulate(
     y, xs = y[:n], xs[:n]
     v = ocv(z, temp, extrapolate=extrapolate) + y
     return Simulation(test.time_s, v, y, xs, z, temp)
+
+
+def _simulate_extended(model, test, ocv, x0, use_measured_temperature: bool, extrapolate: bool) -> Simulation:
+    from .refine import _X0_SCALE, make_batch, to_params
+
+    if use_measured_temperature:
+        raise LpvjaxError(
+            f"{test.source}: an extended model is simulated at the soak temperature (its self-heating effect, "
+            "if any, models the rise); call simulate without use_measured_temperature."
+        )
+    check_temperatures(model.base, [float(test.temperature_c)], extrapolate=extrapolate, what=test.source)
+    params = to_params(model, 1)
+    if x0 is not None:
+        params = eqx.tree_at(lambda p: p.x0, params, jnp.asarray(x0, jnp.float64)[None, :] / _X0_SCALE)
+    batch = make_batch([test], ocv, None, extrapolate, model, pad_multiple=PAD_MULTIPLE)
+    y = _batch_response_jit(params, batch, ocv)[0, : test.n_samples]
+    z = soc(test)
+    temp = np.full_like(z, test.temperature_c)
+    v = ocv(z, temp, extrapolate=extrapolate) + y
+    return Simulation(test.time_s, v, y, jnp.zeros((z.shape[0], 0)), z, temp)
+
+
+def _batch_response(params, batch, ocv):
+    from .refine import batch_response
+
+    return batch_response(params, batch, ocv)
+
+
+_batch_response_jit = eqx.filter_jit(_batch_response)

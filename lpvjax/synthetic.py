@@ -99,12 +99,10 @@ __all__ = [
     "write_campaign",
 ]
 
-#: Gas constant (J / (mol K)).
-R_GAS = 8.314462618
-#: Faraday constant (C / mol).
-FARADAY = 96485.33212
-#: 0 degC in kelvin.
-KELVIN = 273.15
+from ._constants import FARADAY as FARADAY
+from ._constants import KELVIN as KELVIN
+from ._constants import R_GAS as R_GAS
+
 #: Index of the discharge / charge rows of the direction-dependent tables.
 DISCHARGE, CHARGE = 0, 1
 #: Temperatures (degC) of the built-in campaign.

@@ -1,0 +1,501 @@
+"""Candidate model extensions for the discrepancy workflow (:mod:`lpvjax.diagnose`).
+
+An :class:`Effect` is a small ``equinox.Module`` of parameters that changes
+what the LPV model predicts for a test.  :class:`ExtendedModel` is an
+:class:`~lpvjax.model.LPVModel` plus a tuple of effects; the simulator
+(:func:`lpvjax.simulate.simulate`) and the refinement (:func:`lpvjax.refine`)
+accept it, and refinement fits the base model and every effect's
+parameters jointly.
+
+Every effect enters through one of two hooks, applied in ``stage`` order:
+
+- ``log_tau_shift(sig)``: a per-sample shift of every branch's log time
+  constant (SoC-dependent time constants), handled inside the base
+  model's response with exact forward sensitivities;
+- ``apply(y, sig, theta, ocv)``: a map of the predicted over-voltage ``y``
+  (V), stage 0 adds to the electrical response (a slow branch,
+  Butler-Volmer), stage 1 transforms it (self-heating), stage 2 adds
+  equilibrium terms the OCV table lacks (hysteresis, entropic OCV, SoC
+  drift).
+
+``sig`` is the test's :class:`Signals` (current, SoC, time, temperature,
+...), ``theta`` its base parameters at its temperature
+``(log_tau (n,), R nodes (n, 2, s+1), R0 nodes (2, s+1), x0 (n,))``.
+Parameters are stored in scaled units (mV, log s, percent) so that
+Levenberg-Marquardt sees numbers of order one; :meth:`Effect.physical`
+gives them in SI units.  Temperature-dependent parameters have one value per
+temperature knot of the model, interpolated like the model's own.
+
+The library (:data:`EFFECTS`): ``hysteresis``, ``ocv_temperature``,
+``current_dependent_resistance``, ``missing_slow_branch``,
+``soc_dependent_time_constants``, ``self_heating``, ``soc_drift``.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._constants import FARADAY, KELVIN, R_GAS
+from ._sensitivity import isothermal_response
+from .errors import LpvjaxError
+from .model import LPVModel, node_matrix
+from .scheduling import spline_design
+
+__all__ = [
+    "EFFECTS",
+    "Effect",
+    "ExtendedModel",
+    "Signals",
+    "effect_class",
+    "response",
+]
+
+
+class Signals(eqx.Module):
+    """One test's inputs as the effects see them; arrays over samples (N,), padded past the test's end.
+
+    Attributes:
+        dt: hold time of each sample (s).
+        current: recorded current (A, positive on discharge).
+        z: coulomb-counted SoC.
+        elapsed: time since the test's first sample (s).
+        h: SoC node basis times the direction one-hot, (N, 2, s+1).
+        mask: 1 on the test's samples, 0 on padding.
+        temperature_c: the test's temperature (degC), scalar.
+        initial_soc, capacity_ah, coulombic_efficiency: the test's, scalars.
+        t_index, t_weight: the test's place on the model's temperature grid.
+        dlogr_dt: ``-d ln R_dc / dT`` (1/K) of the starting model at this temperature (SoC 0.5,
+            discharge; ``R_dc = R0 + sum R_k``): how much warmer means less resistance.
+    """
+
+    dt: Array
+    current: Array
+    z: Array
+    elapsed: Array
+    h: Array
+    mask: Array
+    temperature_c: Array
+    initial_soc: Array
+    capacity_ah: Array
+    coulombic_efficiency: Array
+    t_index: Array
+    t_weight: Array
+    dlogr_dt: Array
+
+    def at_temperature(self, table: Array) -> Array:
+        """Interpolate a per-temperature-knot table (n_T, ...) at this test (the model's weights)."""
+        if table.shape[0] == 1:
+            return table[0]
+        b = jnp.minimum(self.t_index + 1, table.shape[0] - 1)
+        return table[self.t_index] * (1.0 - self.t_weight) + table[b] * self.t_weight
+
+    @property
+    def soc_basis(self) -> Array:
+        """Hat functions of SoC on the model's nodes, (N, s+1) (direction summed out)."""
+        return self.h.sum(axis=1)
+
+
+def _r0_t(sig: Signals, theta) -> Array:
+    """Small-signal series resistance (ohm) at each sample."""
+    return jnp.einsum("tds,ds->t", sig.h, theta[2])
+
+
+def _rdc_t(sig: Signals, theta) -> Array:
+    """DC resistance ``R0 + sum_k R_k`` (ohm) at each sample."""
+    return _r0_t(sig, theta) + jnp.einsum("tds,kds->t", sig.h, theta[1])
+
+
+def _rc_response(dt: Array, current: Array, tau: Array, r: Array) -> Array:
+    """Voltage (V) of one RC branch (time constant ``tau`` s, resistance ``r`` ohm) from rest, ZOH exact."""
+    lam = jnp.exp(-dt / tau)
+
+    def step(x, inp):
+        lk, gk = inp
+        return lk * x + gk, x
+
+    _, xs = jax.lax.scan(step, jnp.zeros(()), (lam, r * (1.0 - lam) * current))
+    return xs
+
+
+class Effect(eqx.Module):
+    """Base class: a model extension (see the module docstring).
+
+    Subclasses set ``name`` (the library name), ``stage``, ``summary`` (one line for reports)
+    and implement ``apply`` or ``log_tau_shift``, ``physical`` and ``starts``.
+    """
+
+    name: ClassVar[str] = ""
+    stage: ClassVar[int] = 0
+    summary: ClassVar[str] = ""
+
+    def log_tau_shift(self, sig: Signals) -> Array | None:
+        """Per-sample shift of every branch's log time constant, (N,); ``None`` for no shift."""
+        return None
+
+    def apply(self, y: Array, sig: Signals, theta, ocv) -> Array:
+        """The predicted over-voltage (V) with this effect, from ``y`` without it."""
+        return y
+
+    def physical(self) -> dict[str, float | list[float]]:
+        """The parameters in SI units (V, s, ohm, W/K, J/K, A, fractions) for reports."""
+        raise NotImplementedError
+
+    @classmethod
+    def starts(cls, model: LPVModel) -> tuple[Effect, ...]:
+        """Starting points for fitting this effect to a ``model``'s residual (multi-start)."""
+        raise NotImplementedError
+
+    def check_data(self, tests) -> str | None:
+        """Why these tests cannot identify this effect (a sentence saying what to add), or ``None``."""
+        return None
+
+    @property
+    def n_parameters(self) -> int:
+        return int(sum(np.size(x) for x in jax.tree.leaves(self)))
+
+
+def _per_temperature(model: LPVModel, value: float) -> Array:
+    return jnp.full(np.asarray(model.temperatures_c).shape, float(value))
+
+
+def _n_nodes(model: LPVModel) -> int:
+    return int(np.asarray(model.knots).size) + 1
+
+
+def _list(x) -> float | list[float]:
+    a = np.asarray(x, np.float64)
+    return float(a) if a.ndim == 0 else a.tolist()
+
+
+# --------------------------------------------------------------------------
+# the library
+
+
+class Hysteresis(Effect):
+    """Plett's one-state dynamic hysteresis plus an instantaneous term: ``y += M h + M0 s``.
+
+    ``h[k+1] = a_k h[k] - (1 - a_k) sign(i_k)``, ``a_k = exp(-|eta i_k| gamma dt_k / (3600 Q))``
+    (``h`` tends to -1 on discharge, +1 on charge, e-folding every ``1/gamma``
+    of SoC moved); ``s`` is ``-sign`` of the last non-zero current
+    (``sign(h0)`` before any).  ``M``, ``M0`` (mV) per temperature knot;
+    ``gamma`` and the tests' common initial state ``h0 = tanh(h0_atanh)``
+    shared.
+    """
+
+    m_mv: Float[Array, " n_T"]
+    m0_mv: Float[Array, " n_T"]
+    log_gamma: Array
+    h0_atanh: Array
+    name: ClassVar[str] = "hysteresis"
+    stage: ClassVar[int] = 2
+    summary: ClassVar[str] = "dynamic + instantaneous hysteresis (Plett)"
+
+    def apply(self, y, sig, theta, ocv):
+        gamma = jnp.exp(self.log_gamma)
+        h0 = jnp.tanh(self.h0_atanh)
+        i = sig.current
+        eta = jnp.where(i < 0.0, sig.coulombic_efficiency, 1.0)
+        a = jnp.exp(-jnp.abs(eta * i) * gamma * sig.dt / (3600.0 * sig.capacity_ah))
+        sgn = jnp.sign(i)
+
+        def step(carry, inp):
+            h, s = carry[0], carry[1]
+            ak, sk = inp
+            s_now = jnp.where(sk != 0.0, -sk, s)
+            return jnp.stack([ak * h - (1.0 - ak) * sk, s_now]), jnp.stack([h, s_now])
+
+        _, hs = jax.lax.scan(step, jnp.stack([h0, jnp.sign(h0)]), (a, sgn))
+        m, m0 = sig.at_temperature(self.m_mv), sig.at_temperature(self.m0_mv)
+        return y + 1e-3 * (m * hs[:, 0] + m0 * hs[:, 1])
+
+    def physical(self):
+        return {"M_v": _list(1e-3 * self.m_mv), "M0_v": _list(1e-3 * self.m0_mv),
+                "gamma": float(jnp.exp(self.log_gamma)), "h0": float(jnp.tanh(self.h0_atanh))}
+
+    @classmethod
+    def starts(cls, model):
+        return tuple(
+            cls(_per_temperature(model, 5.0), _per_temperature(model, 1.0), jnp.asarray(np.log(g)), jnp.asarray(0.0))
+            for g in (10.0, 40.0, 150.0)
+        )
+
+    def check_data(self, tests):
+        if not any(np.any(t.current_a < 0) for t in tests) or not any(np.any(t.current_a > 0) for t in tests):
+            return "hysteresis needs tests that both charge and discharge; add tests with both directions."
+        return None
+
+
+class EntropicOCV(Effect):
+    """Temperature-dependent OCV: ``y += dOCV/dT(z) (T - reference_c)``, ``dOCV/dT`` (mV/K) on the SoC nodes.
+
+    For an OCV table that is right at ``reference_c`` only (e.g. measured at
+    25 degC and used at every temperature); ``dOCV/dT`` is linear between the
+    model's SoC nodes (its knots and 1), constant below the first.
+    """
+
+    dudt_mv_per_k: Float[Array, " s1"]
+    reference_c: float = eqx.field(static=True, default=25.0)
+    name: ClassVar[str] = "ocv_temperature"
+    stage: ClassVar[int] = 2
+    summary: ClassVar[str] = "entropic OCV term dOCV/dT(SoC) (T - T_ref)"
+
+    def apply(self, y, sig, theta, ocv):
+        return y + 1e-3 * (sig.soc_basis @ self.dudt_mv_per_k) * (sig.temperature_c - self.reference_c)
+
+    def physical(self):
+        return {"dOCV_dT_v_per_k": _list(1e-3 * self.dudt_mv_per_k), "reference_c": self.reference_c}
+
+    @classmethod
+    def starts(cls, model):
+        return (cls(jnp.zeros(_n_nodes(model))),)
+
+    def check_data(self, tests):
+        if all(abs(t.temperature_c - self.reference_c) < 1.0 for t in tests):
+            return (f"the entropic term is zero at its reference temperature {self.reference_c:g} degC and every test "
+                    "is there; add tests at other temperatures.")
+        return None
+
+
+class ButlerVolmer(Effect):
+    """Current-dependent series resistance: the part ``f R0`` of R0 follows Butler-Volmer.
+
+    The instantaneous drop becomes ``(1 - f) R0 i + b asinh(f R0 i / b)``,
+    ``b = R_gas T / (alpha F)``: the same as ``R0 i`` for small currents,
+    less at large ones (``y`` gains ``f R0 i - b asinh(f R0 i / b)``).  ``R0``
+    is the model's, at each sample's SoC, direction and temperature;
+    ``f = sigmoid(fraction_logit)``.  ``alpha`` (default 0.5, symmetric) is
+    fixed: with one free shape parameter ``f`` and ``alpha`` are not
+    separately identifiable from voltage.
+    """
+
+    fraction_logit: Array
+    alpha: float = eqx.field(static=True, default=0.5)
+    name: ClassVar[str] = "current_dependent_resistance"
+    stage: ClassVar[int] = 0
+    summary: ClassVar[str] = "Butler-Volmer (asinh) charge-transfer resistance"
+
+    def apply(self, y, sig, theta, ocv):
+        f = jax.nn.sigmoid(self.fraction_logit)
+        b = R_GAS * (sig.temperature_c + KELVIN) / (self.alpha * FARADAY)
+        u = f * _r0_t(sig, theta) * sig.current
+        return y + u - b * jnp.arcsinh(u / b)
+
+    def physical(self):
+        return {"fraction_of_r0": float(jax.nn.sigmoid(self.fraction_logit)), "alpha": self.alpha}
+
+    @classmethod
+    def starts(cls, model):
+        return (cls(jnp.asarray(0.0)),)
+
+
+class SlowBranch(Effect):
+    """One more RC branch (the model's order was too low): ``y -= x``, ``tau`` shared, ``R`` per temperature knot.
+
+    Independent of SoC and current direction (a diffusion tail);
+    ``x[k+1] = exp(-dt/tau) x[k] + R (1 - exp(-dt/tau)) i_k``, from rest.
+    """
+
+    log_tau_s: Array
+    log_r_mohm: Float[Array, " n_T"]
+    name: ClassVar[str] = "missing_slow_branch"
+    stage: ClassVar[int] = 0
+    summary: ClassVar[str] = "an extra slow RC branch (order too low)"
+
+    def apply(self, y, sig, theta, ocv):
+        r = 1e-3 * jnp.exp(sig.at_temperature(self.log_r_mohm))
+        return y - _rc_response(sig.dt, sig.current, jnp.exp(self.log_tau_s), r)
+
+    def physical(self):
+        return {"tau_s": float(jnp.exp(self.log_tau_s)), "R_ohm": _list(1e-3 * jnp.exp(self.log_r_mohm))}
+
+    @classmethod
+    def starts(cls, model):
+        slowest = float(np.exp(np.max(np.asarray(model.log_tau))))
+        taus = [t for t in (3.0 * slowest, 10.0 * slowest, 30.0 * slowest)]
+        return tuple(cls(jnp.asarray(np.log(t)), _per_temperature(model, 0.0)) for t in taus)
+
+
+class SocTimeConstants(Effect):
+    """SoC-dependent time constants: every branch's ``tau`` times ``exp(g(z) - g(pin_soc))``.
+
+    ``g`` is linear between the model's SoC nodes; it is pinned to 0 at
+    ``pin_soc`` (default 0.5), where the base model's time constants hold,
+    so that it does not compete with them.
+    """
+
+    log_factor: Float[Array, " s1"]
+    pin: tuple[float, ...] = eqx.field(static=True)
+    name: ClassVar[str] = "soc_dependent_time_constants"
+    stage: ClassVar[int] = 0
+    summary: ClassVar[str] = "time constants scheduled on SoC"
+
+    def log_tau_shift(self, sig):
+        return sig.soc_basis @ self.log_factor - jnp.asarray(self.pin) @ self.log_factor
+
+    def physical(self):
+        g = np.asarray(self.log_factor)
+        return {"tau_factor_at_nodes": np.exp(g - np.asarray(self.pin) @ g).tolist()}
+
+    @classmethod
+    def starts(cls, model):
+        return (cls(jnp.zeros(_n_nodes(model)), _hat_weights(model, 0.5)),)
+
+
+def _hat_weights(model: LPVModel, z: float) -> tuple[float, ...]:
+    knots = np.asarray(model.knots)
+    phi = np.asarray(spline_design(jnp.asarray([z]), jnp.asarray(knots)))[0] @ np.linalg.inv(node_matrix(knots))
+    return tuple(float(x) for x in phi)
+
+
+class SelfHeating(Effect):
+    """Self-heating: a lumped thermal state ``C_th dT/dt = i^2 R_dc - hA (T - T_amb)`` warms the cell.
+
+    The warmer cell has less resistance: the electrical over-voltage is
+    scaled by ``exp(-k dT)`` with ``k = -d ln R_dc / dT`` of the model at the
+    test's temperature (:attr:`Signals.dlogr_dt`) — quasi-static, exact for
+    the ohmic part, a good reading for branches faster than the thermal
+    time constant ``C_th / hA``.  ``R_dc = R0 + sum R_k`` is the model's at
+    each sample; parameters ``hA`` (W/K) and ``C_th`` (J/K), log-scaled.
+    """
+
+    log_ha: Array
+    log_cth: Array
+    name: ClassVar[str] = "self_heating"
+    stage: ClassVar[int] = 1
+    summary: ClassVar[str] = "I^2 R self-heating through a lumped thermal state"
+
+    def temperature_rise(self, sig: Signals, theta) -> Array:
+        """Cell temperature above ambient (K) at each sample."""
+        ha, cth = jnp.exp(self.log_ha), jnp.exp(self.log_cth)
+        heat = sig.current**2 * _rdc_t(sig, theta)  # W
+        return _rc_response(sig.dt, heat, cth / ha, 1.0 / ha)  # the thermal state is an RC branch
+
+    def apply(self, y, sig, theta, ocv):
+        return y * jnp.exp(-sig.dlogr_dt * self.temperature_rise(sig, theta))
+
+    def physical(self):
+        ha, cth = float(jnp.exp(self.log_ha)), float(jnp.exp(self.log_cth))
+        return {"hA_w_per_k": ha, "heat_capacity_j_per_k": cth, "thermal_time_constant_s": cth / ha}
+
+    @classmethod
+    def starts(cls, model):
+        return tuple(cls(jnp.asarray(np.log(ha)), jnp.asarray(np.log(ha * tau))) for ha in (0.1, 1.0)
+                     for tau in (300.0, 2000.0))
+
+
+class SocDrift(Effect):
+    """SoC drift of coulomb counting: a current-sensor offset and a capacity error.
+
+    The recorded current is the true one plus ``offset`` (A) and the
+    capacity used for counting is ``(1 + capacity_error)`` times the true
+    one, so the true SoC is ``z + offset t / (3600 Q) + capacity_error (z - z0)``
+    and the prediction gains ``OCV(z_true) - OCV(z) + R0 offset``.
+    Parameters in units of 10 mA and percent.
+    """
+
+    offset_10ma: Array
+    capacity_error_pct: Array
+    name: ClassVar[str] = "soc_drift"
+    stage: ClassVar[int] = 2
+    summary: ClassVar[str] = "coulomb-counting drift (current offset, capacity error)"
+
+    def soc_error(self, sig: Signals) -> Array:
+        """True minus counted SoC at each sample."""
+        off = 0.01 * self.offset_10ma
+        return off * sig.elapsed / (3600.0 * sig.capacity_ah) + 0.01 * self.capacity_error_pct * (sig.z - sig.initial_soc)
+
+    def apply(self, y, sig, theta, ocv):
+        temp = jnp.full_like(sig.z, sig.temperature_c)
+        dz = self.soc_error(sig)
+        shift = ocv(sig.z + dz, temp, extrapolate=True) - ocv(sig.z, temp, extrapolate=True)
+        return y + shift + _r0_t(sig, theta) * 0.01 * self.offset_10ma
+
+    def physical(self):
+        return {"current_offset_a": 0.01 * float(self.offset_10ma), "capacity_error": 0.01 * float(self.capacity_error_pct)}
+
+    @classmethod
+    def starts(cls, model):
+        return (cls(jnp.asarray(0.0), jnp.asarray(0.0)),)
+
+
+#: The library of candidate effects, by name.
+EFFECTS: dict[str, type[Effect]] = {
+    cls.name: cls
+    for cls in (Hysteresis, EntropicOCV, ButlerVolmer, SlowBranch, SocTimeConstants, SelfHeating, SocDrift)
+}
+
+
+def effect_class(name: str) -> type[Effect]:
+    """The effect class of a library name; an unknown name is an error that lists the library."""
+    try:
+        return EFFECTS[name]
+    except KeyError:
+        import difflib
+
+        close = difflib.get_close_matches(str(name), EFFECTS, n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise LpvjaxError(f"unknown effect {name!r}; choose from {', '.join(EFFECTS)}.{hint}") from None
+
+
+# --------------------------------------------------------------------------
+# the extended model and its response
+
+
+class ExtendedModel(eqx.Module):
+    """An :class:`~lpvjax.model.LPVModel` with extensions (:class:`Effect`), simulated and refined as one.
+
+    The attributes of the base model (``order``, ``knots``,
+    ``temperatures_c``, ``soc_range`` ...) read through.
+    """
+
+    base: LPVModel
+    effects: tuple[Effect, ...]
+
+    def __check_init__(self):
+        names = [e.name for e in self.effects]
+        if len(set(names)) != len(names):
+            raise LpvjaxError(f"ExtendedModel: effects {names} repeat one; each effect may appear once.")
+
+    def __getattr__(self, item):  # read-through to the base model
+        if item in ("base", "effects") or item.startswith("__"):
+            raise AttributeError(item)
+        return getattr(self.base, item)
+
+    @property
+    def effect_names(self) -> tuple[str, ...]:
+        return tuple(e.name for e in self.effects)
+
+    def with_effect(self, effect: Effect) -> ExtendedModel:
+        """This model plus ``effect`` (replacing an effect of the same name)."""
+        return ExtendedModel(self.base, tuple(e for e in self.effects if e.name != effect.name) + (effect,))
+
+
+def split_model(model) -> tuple[LPVModel, tuple[Effect, ...]]:
+    """``(base LPVModel, effects)`` of a plain or extended model."""
+    if isinstance(model, ExtendedModel):
+        return model.base, model.effects
+    if isinstance(model, LPVModel):
+        return model, ()
+    raise LpvjaxError(f"expected an LPVModel or ExtendedModel, got {type(model).__name__}.")
+
+
+def response(theta, sig: Signals, effects: tuple[Effect, ...], ocv) -> Float[Array, " N"]:
+    """Predicted over-voltage (V) of one test: the base response with every effect applied.
+
+    ``theta`` are the base parameters at the test's temperature (see the
+    module docstring); pure and differentiable (forward mode).
+    """
+    shifts = [s for e in effects if (s := e.log_tau_shift(sig)) is not None]
+    if shifts:
+        n = theta[0].shape[0]
+        theta = (*theta[:4], jnp.broadcast_to(sum(shifts)[:, None], (sig.dt.shape[0], n)))
+    y = isothermal_response(theta, sig.dt, sig.current, sig.h)
+    for e in sorted(effects, key=lambda e: e.stage):
+        y = e.apply(y, sig, theta, ocv)
+    return y
