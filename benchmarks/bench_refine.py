@@ -121,7 +121,6 @@ def holdout(args) -> None:
 
 def scipy_peer(args) -> None:
     import jax
-    import jax.numpy as jnp
     from jax.flatten_util import ravel_pytree
     from scipy.optimize import least_squares
 

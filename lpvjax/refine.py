@@ -40,13 +40,20 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
 
+from ._lapack_threads import single_thread_lapack
+from ._sensitivity import isothermal_response, node_basis
 from .data import Test, soc
 from .effects import Effect, ExtendedModel, Signals, response, split_model
 from .errors import LpvjaxError
-from .model import LPVModel, check_soc, check_temperatures, node_matrix, nodes_to_coef, temperature_weights
+from .model import (
+    LPVModel,
+    check_soc,
+    check_temperatures,
+    node_matrix,
+    nodes_to_coef,
+    temperature_weights,
+)
 from .ocv import OCVTable, check_coverage
-from ._lapack_threads import single_thread_lapack
-from ._sensitivity import isothermal_response, node_basis
 from .simulate import sample_periods
 
 _X0_SCALE = 0.01  # V per unit of the x0 parameter

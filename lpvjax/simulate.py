@@ -16,9 +16,8 @@ from jaxtyping import Array, ArrayLike, Float
 from .data import soc
 from .errors import LpvjaxError
 from .model import check_soc, check_temperatures
-from .scheduling import spline_design
 from .ocv import check_coverage
-
+from .scheduling import spline_design
 
 # --------------------------------------------------------------------------
 # the LPV model over (SoC, temperature, direction)
