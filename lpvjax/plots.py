@@ -10,13 +10,18 @@ Every function returns a :class:`matplotlib.figure.Figure` built directly
 - :func:`r0_surface`: R0 (mOhm) over SoC x temperature, one direction (Figs. 12-13)
 - :func:`time_constants`: tau_k (s) vs temperature, grid and interpolation (Figs. 14-15)
 - :func:`rms_table_figure`: RMS error (mV) per test, subspace vs refined (Table 1)
+- :func:`discrepancy_report`: where the residual lives (a :class:`~lpvjax.localise.Localisation`)
+- :func:`residual_comparison`: residual (mV) vs time before and after a model repair
 
 Conventions follow the package: direction 0 = charge, 1 = discharge; SoC is
-drawn in percent; the voltage error is ``simulated - measured``.
+drawn in percent; the voltage error is ``simulated - measured``, except in
+the discrepancy figures, which draw the residual ``measured - simulated`` of
+:mod:`lpvjax.localise` (and say so on the axis).
 """
 
 from __future__ import annotations
 
+import math
 import os
 import re
 from collections.abc import Mapping
@@ -31,17 +36,25 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import LogFormatter
 
 from .errors import LpvjaxError
-from .isothermal import DIRECTIONS, EquivalentCircuit, IsothermalModel, IsothermalResult, equivalent_circuit
+from .isothermal import (
+    DIRECTIONS,
+    EquivalentCircuit,
+    IsothermalModel,
+    IsothermalResult,
+    equivalent_circuit,
+)
 from .model import LPVModel, check_temperatures, from_isothermal
 
 __all__ = [
-    "singular_values",
-    "voltage_fit",
-    "r0_vs_soc",
+    "discrepancy_report",
     "r0_surface",
-    "time_constants",
+    "r0_vs_soc",
+    "residual_comparison",
     "rms_table_figure",
     "save_all",
+    "singular_values",
+    "time_constants",
+    "voltage_fit",
 ]
 
 #: Colours of the two current directions (charge, discharge).
@@ -479,6 +492,267 @@ def rms_table_figure(
     if after:  # outside the axes, so that it never hides a bar or its value
         fig.legend(loc="outside lower center", ncols=2, fontsize="small")
     ax.set_title(title or ("RMS voltage error per test" + (f": {labels[0]} vs {labels[1]}" if after else "")))
+    return fig
+
+
+# --------------------------------------------------------------------------
+# discrepancy localisation (lpvjax.localise)
+
+_RESIDUAL_COLOR = "tab:purple"
+_REST_COLOR = "0.6"
+
+
+def _short_tick(table: str, label: str) -> str:
+    """A tick label without the unit that the axis label carries."""
+    if table == "soc" and label.startswith("SoC "):
+        return label[4:].removesuffix(" %")
+    if table == "temperature":
+        return label.removesuffix(" degC")
+    if table in ("since_direction_change", "frequency"):
+        return label.removesuffix(" s").removesuffix(" Hz")
+    return label
+
+
+_AXIS_LABELS = {
+    "test": "test",
+    "temperature": f"soak temperature ({_DEG})",
+    "soc": "SoC band (%)",
+    "current": "current direction and C-rate",
+    "rest_load": "state",
+    "since_direction_change": "time since the last current-direction change (s)",
+    "frequency": "frequency band (Hz)",
+}
+
+
+def _bar_color(table: str, label: str) -> str:
+    if table in ("current", "rest_load"):
+        if label == "rest":
+            return _REST_COLOR
+        if label.startswith("discharge"):
+            return DIRECTION_COLORS[1]
+        if label.startswith("charge"):
+            return DIRECTION_COLORS[0]
+        return "tab:olive"  # "load"
+    return _RESIDUAL_COLOR
+
+
+def _ticks(ax, labels: list[str]) -> None:
+    x = np.arange(len(labels))
+    rotate = len(labels) > 7 or max(len(t) for t in labels) * len(labels) > 48
+    ax.set_xticks(x, labels, fontsize="small", rotation=30 if rotate else 0, ha="right" if rotate else "center",
+                  rotation_mode="anchor")
+
+
+def _rms_panel(ax, loc, table: str) -> None:
+    """Bars of the RMS (mV) per row of ``table``, labelled with the share of the squared error."""
+    rows = loc.tables[table]
+    x = np.arange(len(rows))
+    heights = [r.rms_mv if r.n else 0.0 for r in rows]
+    bars = ax.bar(x, heights, 0.7, color=[_bar_color(table, r.label) for r in rows])
+    texts = ax.bar_label(bars, [f"{100 * r.share:.0f}%" if r.n else "no data" for r in rows], fontsize="x-small",
+                         padding=2)
+    for t in texts:  # the overall-RMS line passes behind the labels, not through them
+        t.set_bbox({"facecolor": "w", "edgecolor": "none", "pad": 0.6, "alpha": 0.85})
+    ax.axhline(loc.overall.rms_mv, color="0.2", ls="--", lw=1.0, zorder=1.5)
+    _ticks(ax, [_short_tick(table, r.label) for r in rows])
+    ax.set_ylabel("RMS residual (mV)")
+    ax.set_xlabel(_AXIS_LABELS[table])
+    top = max([loc.overall.rms_mv, *heights])
+    ax.set_ylim(0.0, 1.2 * top if top > 0 else 1.0)
+    ax.set_xlim(-0.6, len(rows) - 0.4)
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.set_title(loc.titles.get(table, table).replace("by ", "RMS by ", 1) if table != "rest_load"
+                 else "RMS at rest vs under load", fontsize="medium")
+
+
+def _frequency_panel(ax, loc) -> None:
+    rows = loc.tables["frequency"]
+    x = np.arange(len(rows))
+    shares = [100 * r.share if math.isfinite(r.share) else 0.0 for r in rows]
+    colors = ["tab:gray"] + [_RESIDUAL_COLOR] * (len(rows) - 1)
+    bars = ax.bar(x, shares, 0.7, color=colors)
+    ax.bar_label(bars, [f"{r.rms_mv:.2f} mV" if r.n and math.isfinite(r.rms_mv) else "no bins" for r in rows],
+                 fontsize="x-small", padding=2)
+    _ticks(ax, [_short_tick("frequency", r.label) for r in rows])
+    ax.set_ylabel("share of squared error (%)")
+    ax.set_xlabel(_AXIS_LABELS["frequency"])
+    ax.set_ylim(0.0, 1.2 * max([*shares, 1.0]))
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.set_title("Residual energy by frequency (bar label: RMS of the band)", fontsize="medium")
+
+
+def _cross_panel(fig, ax, loc, name: str) -> None:
+    """Heat map of the RMS (mV) of a cross table ``"a x b"``: a on the y axis, b on the x axis."""
+    a, b = name.split(" x ")
+    ya = [r.label for r in loc.tables[a]]
+    xb = [r.label for r in loc.tables[b]]
+    cells = {r.label: r for r in loc.tables[name]}
+    rms = np.full((len(ya), len(xb)), np.nan)
+    for i, la in enumerate(ya):
+        for j, lb in enumerate(xb):
+            r = cells.get(f"{la} at {lb}")
+            if r is not None and r.n:
+                rms[i, j] = r.rms_mv
+    keep = ~np.all(np.isnan(rms), axis=1)  # rows without any data anywhere (e.g. no charge > 2C at all)
+    rms, ya = rms[keep], [la for la, k in zip(ya, keep) if k]
+    cmap = matplotlib.colormaps["magma_r"].with_extremes(bad="0.93")
+    vmax = float(np.nanmax(rms)) if np.isfinite(rms).any() else 1.0
+    im = ax.imshow(np.ma.masked_invalid(rms), cmap=cmap, vmin=0.0, vmax=vmax, aspect="auto", interpolation="nearest")
+    for i in range(rms.shape[0]):
+        for j in range(rms.shape[1]):
+            if np.isfinite(rms[i, j]):
+                dark = rms[i, j] > 0.55 * vmax
+                ax.text(j, i, f"{rms[i, j]:.1f}", ha="center", va="center", fontsize="x-small",
+                        color="w" if dark else "k")
+    ax.set_xticks(np.arange(len(xb)), [_short_tick(b, t) for t in xb], fontsize="small")
+    ax.set_yticks(np.arange(len(ya)), [_short_tick(a, t) for t in ya], fontsize="small")
+    ax.set_xlabel(_AXIS_LABELS[b])
+    ax.set_ylabel(_AXIS_LABELS[a])
+    cbar = fig.colorbar(im, ax=ax, pad=0.01)
+    cbar.set_label("RMS residual (mV)")
+    ax.set_title(f"RMS (mV) by {_AXIS_LABELS[a].split(' (')[0]} and {_AXIS_LABELS[b].split(' (')[0]} "
+                 "(grey: no data)", fontsize="medium")
+
+
+def discrepancy_report(localisation, *, title: str | None = None) -> Figure:
+    """Where the residual lives: bar charts of a :class:`~lpvjax.localise.Localisation`.
+
+    Panels: RMS residual (mV) per SoC band, per soak temperature, per
+    current direction and C-rate bin (rest grey, charge blue, discharge
+    red), per time-since-direction-change bin, at rest vs under load, and
+    the share of the squared error (%) per frequency band (the mean/DC part
+    in grey, each bar labelled with the band's RMS in mV).  RMS bars are
+    labelled with their share of the total squared error, empty bins say
+    "no data", and the dashed line is the overall RMS.  When the
+    localisation has a cross table (default ``"current x temperature"``)
+    whose two breakdowns both have more than one non-empty row, a heat map
+    of its RMS (mV) is added below.  The residual is
+    ``measured - simulated``.
+    """
+    from .localise import Localisation
+
+    loc = localisation
+    if not isinstance(loc, Localisation):
+        raise LpvjaxError(
+            f"discrepancy_report: expected a Localisation (from lpvjax.localise.localise), got {type(loc).__name__}."
+        )
+    missing = [t for t in ("soc", "temperature", "current", "since_direction_change", "rest_load", "frequency")
+               if t not in loc.tables]
+    if missing:
+        raise LpvjaxError(f"discrepancy_report: the localisation lacks the breakdown(s) {missing}.")
+    def _worth_a_map(name: str) -> bool:  # a cross of two breakdowns that both vary (else it repeats a panel)
+        parts = name.split(" x ")
+        return len(parts) == 2 and all(p in loc.tables and sum(r.n > 0 for r in loc.tables[p]) > 1 for p in parts)
+
+    cross = next((n for n in loc.tables if " x " in n and _worth_a_map(n)), None)
+    heights = [3.3, 3.5, 3.3]
+    if cross is not None:
+        a = cross.split(" x ")[0]
+        n_rows = sum(1 for r in loc.tables[a] if r.n)
+        heights.append(1.4 + 0.28 * max(n_rows, 3))
+    fig = _figure(12.0, sum(heights) + 1.2)
+    gs = fig.add_gridspec(len(heights), 2, height_ratios=heights, width_ratios=(1.35, 1.0))
+    _rms_panel(fig.add_subplot(gs[0, 0]), loc, "soc")
+    _rms_panel(fig.add_subplot(gs[0, 1]), loc, "temperature")
+    _rms_panel(fig.add_subplot(gs[1, 0]), loc, "current")
+    _rms_panel(fig.add_subplot(gs[1, 1]), loc, "since_direction_change")
+    _frequency_panel(fig.add_subplot(gs[2, 0]), loc)
+    _rms_panel(fig.add_subplot(gs[2, 1]), loc, "rest_load")
+    if cross is not None:
+        _cross_panel(fig, fig.add_subplot(gs[3, :]), loc, cross)
+    o = loc.overall
+    handles = [
+        Line2D([], [], color="0.2", ls="--", lw=1.0, label=f"overall RMS {o.rms_mv:.2f} mV"),
+        Line2D([], [], ls="none", marker="$12\\%$", ms=14, color="0.2",
+               label="bar label: share of the total squared error"),
+    ]
+    fig.legend(handles=handles, loc="outside lower center", ncols=2, fontsize="small", frameon=False)
+    n_tests = len(loc.tables.get("test", ()))
+    fig.suptitle(title or f"Where the residual (measured - simulated) lives: {n_tests} test"
+                 f"{'s' if n_tests != 1 else ''}, {o.n} samples, overall RMS {o.rms_mv:.2f} mV, "
+                 f"mean {o.mean_mv:+.2f} mV")
+    return fig
+
+
+def _as_series(time_s, before, after) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    many = isinstance(time_s, (list, tuple)) and len(time_s) > 0 and np.ndim(time_s[0]) == 1
+    if many:
+        if not (isinstance(before, (list, tuple)) and isinstance(after, (list, tuple))
+                and len(before) == len(time_s) == len(after)):
+            raise LpvjaxError(
+                "residual_comparison: with a list of time arrays, pass lists of the same length of "
+                "residual_before_v and residual_after_v (one array per test)."
+            )
+        series = list(zip(time_s, before, after))
+    else:
+        series = [(time_s, before, after)]
+    if not series:
+        raise LpvjaxError("residual_comparison: nothing to plot; pass a time array and two residual arrays (V).")
+    out = []
+    for j, (t, b, a) in enumerate(series):
+        t, b, a = (np.asarray(x, np.float64) for x in (t, b, a))
+        where = f"residual_comparison: test {j}" if many else "residual_comparison"
+        if t.ndim != 1 or t.size < 2 or b.shape != t.shape or a.shape != t.shape:
+            raise LpvjaxError(
+                f"{where}: time_s {t.shape}, residual_before_v {b.shape} and residual_after_v {a.shape} must be "
+                "one-dimensional arrays of the same length (at least 2 samples)."
+            )
+        for name, x in (("time_s", t), ("residual_before_v", b), ("residual_after_v", a)):
+            bad = np.flatnonzero(~np.isfinite(x))
+            if bad.size:
+                raise LpvjaxError(f"{where}: {name} sample {int(bad[0])} is {x[bad[0]]!r}; give finite values.")
+        out.append((t, b, a))
+    return out
+
+
+def _rms_mv(x: np.ndarray) -> float:
+    return float(1e3 * np.sqrt(np.mean(np.square(x))))
+
+
+def residual_comparison(
+    time_s,
+    residual_before_v,
+    residual_after_v,
+    *,
+    title: str | None = None,
+    labels: tuple[str, str] = ("before", "after"),
+    names=None,
+) -> Figure:
+    """Residual (measured - simulated, mV) against time (h) before and after a model repair.
+
+    ``time_s`` (s) and the two residuals (V) are arrays of one test, or lists
+    of arrays, one per test (then one panel per test, ``names`` their
+    titles).  Time is counted from each test's first sample.  Each line's
+    legend gives its RMS (mV); the title gives the pooled RMS before and
+    after.
+    """
+    series = _as_series(time_s, residual_before_v, residual_after_v)
+    if names is not None and len(names) != len(series):
+        raise LpvjaxError(f"residual_comparison: {len(names)} names for {len(series)} tests.")
+    if len(labels) != 2:
+        raise LpvjaxError("residual_comparison: labels must be two strings, e.g. ('before', 'after').")
+    n = len(series)
+    fig = _figure(8.0, 1.2 + 2.6 * n)
+    axes = fig.subplots(n, 1, squeeze=False)[:, 0]
+    for j, (ax, (t, b, a)) in enumerate(zip(axes, series)):
+        t_h = (t - t[0]) / 3600.0
+        ax.plot(t_h, 1e3 * b, color="tab:red", lw=0.7, alpha=0.8, label=f"{labels[0]} (RMS {_rms_mv(b):.2f} mV)")
+        ax.plot(t_h, 1e3 * a, color="tab:green", lw=0.7, alpha=0.9, label=f"{labels[1]} (RMS {_rms_mv(a):.2f} mV)")
+        ax.axhline(0.0, color="0.3", lw=0.8)
+        ax.set_xlabel("time (h)")
+        ax.set_ylabel("meas. - sim. (mV)")
+        ax.set_xlim(t_h[0], t_h[-1])
+        ax.grid(True, alpha=0.3)
+        leg = ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncols=2, fontsize="small", frameon=False,
+                        borderaxespad=0.2)
+        for h in leg.legend_handles:
+            h.set_linewidth(2.0)
+        if names is not None:
+            ax.set_title(str(names[j]), fontsize="medium", loc="right")
+    rb = _rms_mv(np.concatenate([s[1] for s in series]))
+    ra = _rms_mv(np.concatenate([s[2] for s in series]))
+    pooled = " (all tests)" if n > 1 else ""
+    fig.suptitle(title or f"Voltage residual, {labels[0]} vs {labels[1]}: RMS {rb:.2f} -> {ra:.2f} mV{pooled}")
     return fig
 
 

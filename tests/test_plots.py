@@ -1,5 +1,6 @@
 """Figures (lpvjax.plots): structure, units in the labels, plotted data equal to the model's, PNG output."""
 
+import itertools
 import struct
 from pathlib import Path
 
@@ -12,7 +13,8 @@ from matplotlib.figure import Figure
 from lpvjax import plots
 from lpvjax.errors import LpvjaxError
 from lpvjax.isothermal import equivalent_circuit
-from lpvjax.pipeline import fit_campaign, validate_campaign
+from lpvjax.localise import localise, residual_record
+from lpvjax.pipeline import campaign_ocv, fit_campaign, validate_campaign
 from lpvjax.simulate import simulate
 from lpvjax.synthetic import make_campaign
 
@@ -199,7 +201,7 @@ def test_rms_table_figure(scores):
     ax = fig.axes[0]
     assert "(mV)" in ax.get_ylabel()
     np.testing.assert_allclose([p.get_height() for p in ax.patches], [s.rms_mv for s in scores])
-    assert [t.get_text() for t in ax.get_xticklabels()][0] == "step_15C.csv\n(fit)"
+    assert ax.get_xticklabels()[0].get_text() == "step_15C.csv\n(fit)"
     # subspace vs refined: dicts in another order are matched by file name
     after = [dict(s.as_dict(), rms_mv=0.5 * s.rms_mv) for s in reversed(scores)]
     fig2 = plots.rms_table_figure(scores, after)
@@ -243,3 +245,107 @@ def test_save_all_writes_pngs(setup, scores, tmp_path):
 def test_plots_never_use_pyplot():
     src = Path(plots.__file__).read_text()
     assert "import pyplot" not in src and "matplotlib.pyplot" not in src and "plt." not in src
+
+
+# --------------------------------------------------------------------------
+# discrepancy localisation
+
+
+@pytest.fixture(scope="module")
+def records(setup):
+    c, fit = setup
+    ocv = campaign_ocv(c)
+    return [residual_record(t, simulate(fit.model, t, ocv)) for t in c.tests]
+
+
+def _axes_by_title(fig):
+    return {ax.get_title(): ax for ax in fig.axes if ax.get_title()}
+
+
+def _no_overlapping_ticks(fig):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(fig).draw()
+    renderer = fig.canvas.get_renderer()
+    for ax in fig.axes:
+        labels = [t for t in ax.get_xticklabels() if t.get_text()]
+        for a, b in itertools.pairwise(labels):
+            angle = np.deg2rad(a.get_rotation())
+            if angle == 0:
+                assert not a.get_window_extent(renderer).overlaps(b.get_window_extent(renderer)), ax.get_title()
+            else:  # parallel slanted labels: their distance across the slant must exceed a line of text
+                x_a, x_b = (ax.transData.transform((t.get_position()[0], 0))[0] for t in (a, b))
+                assert (x_b - x_a) * np.sin(angle) > a.get_fontsize() * fig.dpi / 72.0, ax.get_title()
+
+
+def test_discrepancy_report(records):
+    loc = localise(records)
+    fig = plots.discrepancy_report(loc)
+    assert isinstance(fig, Figure)
+    panels = _axes_by_title(fig)
+    assert len(fig.axes) == 8  # six bar panels, the current x temperature heat map and its colour bar
+    for title, table in (("RMS by SoC band", "soc"), ("RMS by soak temperature", "temperature"),
+                         ("RMS by current direction and C-rate", "current"),
+                         ("RMS by time since the last current-direction change", "since_direction_change"),
+                         ("RMS at rest vs under load", "rest_load")):
+        ax = panels[title]
+        assert ax.get_ylabel() == "RMS residual (mV)" and ax.get_xlabel()
+        np.testing.assert_allclose([p.get_height() for p in ax.patches],
+                                   [r.rms_mv if r.n else 0.0 for r in loc[table]])
+        assert len(ax.get_xticklabels()) == len(loc[table])
+    assert panels["RMS by SoC band"].get_xlabel() == "SoC band (%)"
+    assert "\N{DEGREE SIGN}C" in panels["RMS by soak temperature"].get_xlabel()
+    assert "(s)" in panels["RMS by time since the last current-direction change"].get_xlabel()
+    freq = next(ax for t, ax in panels.items() if t.startswith("Residual energy by frequency"))
+    assert freq.get_ylabel() == "share of squared error (%)" and "(Hz)" in freq.get_xlabel()
+    np.testing.assert_allclose([p.get_height() for p in freq.patches], [100 * r.share for r in loc["frequency"]])
+    assert freq.get_xticklabels()[0].get_text() == "mean (DC)"
+    heat = next(ax for t, ax in panels.items() if t.startswith("RMS (mV) by current"))
+    assert "\N{DEGREE SIGN}C" in heat.get_xlabel() and heat.get_ylabel() == "current direction and C-rate"
+    assert f"{loc.overall.rms_mv:.2f} mV" in fig.get_suptitle()
+    assert all(t for t in _texts(fig)[:1])
+    _no_overlapping_ticks(fig)
+    # without a cross table: the six bar panels only
+    assert len(plots.discrepancy_report(localise(records, crosses=())).axes) == 6
+    assert len(plots.discrepancy_report(localise(records[:1])).axes) == 6  # one temperature: the map would repeat
+    with pytest.raises(LpvjaxError, match="expected a Localisation"):
+        plots.discrepancy_report({"tables": {}})
+
+
+def test_residual_comparison(records):
+    rec = records[0]
+    after = 0.5 * rec.residual_v
+    fig = plots.residual_comparison(rec.time_s, rec.residual_v, after)
+    assert isinstance(fig, Figure) and len(fig.axes) == 1
+    ax = fig.axes[0]
+    assert ax.get_xlabel() == "time (h)" and "(mV)" in ax.get_ylabel()
+    rms_b = 1e3 * np.sqrt(np.mean(rec.residual_v**2))
+    before_line = _line(ax, f"before (RMS {rms_b:.2f} mV)")
+    after_line = _line(ax, f"after (RMS {rms_b / 2:.2f} mV)")
+    np.testing.assert_allclose(before_line.get_xdata(), (rec.time_s - rec.time_s[0]) / 3600.0)
+    np.testing.assert_allclose(before_line.get_ydata(), 1e3 * rec.residual_v)
+    np.testing.assert_allclose(after_line.get_ydata(), 1e3 * after)
+    assert f"{rms_b:.2f} -> {rms_b / 2:.2f} mV" in fig.get_suptitle()
+    # a list of tests: one panel each, named
+    many = plots.residual_comparison([r.time_s for r in records[:3]], [r.residual_v for r in records[:3]],
+                                     [0.1 * r.residual_v for r in records[:3]], labels=("plain", "repaired"),
+                                     names=[r.source for r in records[:3]], title="repair")
+    assert len(many.axes) == 3 and many.get_suptitle() == "repair"
+    for ax, r in zip(many.axes, records[:3]):
+        assert ax.get_title(loc="right") == r.source and ax.get_xlabel() == "time (h)"
+        assert ax.get_legend().get_texts()[0].get_text().startswith("plain (RMS ")
+    with pytest.raises(LpvjaxError, match="same length"):
+        plots.residual_comparison(rec.time_s, rec.residual_v, after[:-1])
+    with pytest.raises(LpvjaxError, match="residual_after_v sample 3"):
+        plots.residual_comparison(rec.time_s, rec.residual_v, np.where(np.arange(after.size) == 3, np.nan, after))
+    with pytest.raises(LpvjaxError, match="lists of the same length"):
+        plots.residual_comparison([rec.time_s], [rec.residual_v], after)
+
+
+def test_discrepancy_pngs(records, tmp_path):
+    loc = localise(records)
+    figs = {"discrepancy": plots.discrepancy_report(loc),
+            "residual_comparison": plots.residual_comparison(records[0].time_s, records[0].residual_v,
+                                                             0.5 * records[0].residual_v)}
+    for p in plots.save_all(figs, tmp_path):
+        assert p.stat().st_size > 5000 and p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
