@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = rms_table(before, after, campaign.temperatures, field="rms_mv_soc_5_95" if args.soc_5_95 else "rms_mv")
     span = "over SoC 5-95 %" if args.soc_5_95 else "over the whole test"
     print(f"RMS voltage error in mV {span}, open loop from rest; {what}; order {fit.order}; "
-          f"refinement {res.status} after {res.n_steps} steps")
+          f"refinement {res.status} ({res.n_steps} steps)")
     print()
     print_table(format_rows(rows, args.digits), list(RMS_TABLE_HEADER), args.markdown)
     for name, sec in stages:
