@@ -2,14 +2,16 @@
 
 Implements Hu & Yurkovich (J. Power Sources, 2011): subspace identification
 of an LPV over-voltage model per temperature, its RC standard form, and its
-interpolation over temperature; plus a differentiable simulator and a joint
-optimistix refinement over all temperatures.
+interpolation over temperature; plus a differentiable simulator, a joint
+optimistix refinement over all temperatures, and a discrepancy workflow that
+names a missing effect (:mod:`lpvjax.effects`), adds it and refits.
 
 Importing this package enables float64 in JAX (``jax_enable_x64``) for the
 whole process; see :mod:`lpvjax._x64`.
 """
 
-from . import _x64 as _x64  # noqa: F401  (must run before anything touches jax arrays)
+from . import _x64 as _x64
+from . import effects as effects
 from . import synthetic as synthetic
 from .campaign import Campaign as Campaign
 from .campaign import load_campaign as load_campaign
@@ -19,6 +21,11 @@ from .data import make_test as make_test
 from .data import overvoltage as overvoltage
 from .data import resample as resample
 from .data import soc as soc
+from .diagnose import Diagnosis as Diagnosis
+from .diagnose import diagnose as diagnose
+from .diagnose import find_effects as find_effects
+from .diagnose import repair as repair
+from .effects import ExtendedModel as ExtendedModel
 from .errors import DataError as DataError
 from .errors import DataWarning as DataWarning
 from .errors import ExcitationError as ExcitationError
@@ -28,6 +35,7 @@ from .isothermal import IsothermalModel as IsothermalModel
 from .isothermal import equivalent_circuit as equivalent_circuit
 from .isothermal import identify_isothermal as identify_isothermal
 from .iterative import identify_iterative as identify_iterative
+from .localise import localise as localise
 from .model import LPVModel as LPVModel
 from .model import from_isothermal as from_isothermal
 from .ocv import OCVTable as OCVTable
@@ -35,6 +43,7 @@ from .ocv import extract_ocv as extract_ocv
 from .ocv import make_ocv_table as make_ocv_table
 from .pipeline import fit_campaign as fit_campaign
 from .pipeline import validate_campaign as validate_campaign
+from .pybamm_export import to_pybamm as to_pybamm
 from .refine import RefineResult as RefineResult
 from .refine import refine as refine
 from .scheduling import check_excitation as check_excitation

@@ -1,4 +1,4 @@
-"""Command line: ``lpvjax demo | fit | validate | simulate | plot``.
+"""Command line: ``lpvjax demo | fit | validate | simulate | diagnose | plot``.
 
 Exit codes scripts can rely on: 0 success, 1 a fit or computation failed,
 2 bad input (a file, column, option or value that must be fixed).  Errors
@@ -90,6 +90,7 @@ def cmd_fit(args) -> int:
         "kind": kind,
         "refinement_status": status,
         "cell": campaign.cell,
+        "capacity_ah": campaign.capacity_ah,
         "campaign": str(args.campaign),
         "order": fit.order,
         "order_votes": [list(v) for v in fit.order_votes],
@@ -318,6 +319,99 @@ def cmd_simulate(args) -> int:
 
 
 # --------------------------------------------------------------------------
+# diagnose
+
+
+def _check_model_matches(meta: dict, campaign, model_path) -> None:
+    """The model file's cell and capacity (written by lpvjax fit) against the campaign's."""
+    from .errors import LpvjaxError
+
+    cell = meta.get("cell")
+    if cell is not None and campaign.cell is not None and str(cell) != str(campaign.cell):
+        raise LpvjaxError(
+            f"{model_path} was fitted to cell {cell!r}, but {campaign.path} is cell {campaign.cell!r}; diagnose a "
+            "model with the campaign of its own cell (or fit one to this campaign with lpvjax fit)."
+        )
+    cap = meta.get("capacity_ah")
+    if cap is not None and abs(float(cap) - campaign.capacity_ah) > 0.05 * campaign.capacity_ah:
+        raise LpvjaxError(
+            f"{model_path} was fitted with capacity {float(cap):g} Ah, but {campaign.path} says "
+            f"{campaign.capacity_ah:g} Ah; these are different cells or the capacity changed (refit the model)."
+        )
+
+
+def cmd_diagnose(args) -> int:
+    from .campaign import load_campaign
+    from .diagnose import diagnose, find_effects
+    from .errors import LpvjaxError
+    from .pipeline import campaign_ocv
+    from .serialization import load_model, save_model
+
+    if args.output and not args.repair:
+        raise LpvjaxError("-o/--output writes the repaired model; add --repair (or drop -o).")
+    model, meta = load_model(args.model)
+    campaign = load_campaign(args.campaign)
+    _check_model_matches(meta, campaign, args.model)
+    ocv = campaign_ocv(campaign)
+    tests = [t for t in campaign.tests if t.role in ("fit", "validate")]
+    candidates = args.candidates
+    figures = {}
+    if args.repair:
+        wf = find_effects(model, tests, ocv, max_rounds=args.rounds, candidates=candidates, progress=_say,
+                          max_steps=args.max_steps)
+        effects = wf.effects
+        report = wf.format()
+        diagnoses = wf.diagnoses
+        if args.output:
+            save_model(wf.model, args.output, {**meta, "kind": "repaired", "effects_added": [e["name"] for e in effects],
+                                               "repaired_from": str(args.model)})
+            _say(f"wrote {args.output}")
+        for k, r in enumerate(wf.repairs):
+            figures[f"residual_round{k + 1}_{r.effect}"] = r.figure()
+        stopped = wf.stopped
+    else:
+        _say(f"diagnosing {len(tests)} tests ...")
+        d = diagnose(model, tests, ocv, candidates=candidates)
+        diagnoses = (d,)
+        report = d.format()
+        effects = []
+        if d.best != "none":
+            c = d.candidate(d.best)
+            effects.append({"name": c.name, "score": c.score, "bic_gain": c.bic_gain,
+                            "rms_before_mv": c.held_rms_before_mv if np.isfinite(c.held_rms_before_mv) else c.fit_rms_before_mv,
+                            "rms_after_mv": c.held_rms_after_mv if np.isfinite(c.held_rms_after_mv) else c.fit_rms_after_mv,
+                            "parameters": c.parameters, "note": "linearised refit; run with --repair for the full refit"})
+        stopped = None
+    if args.figures:
+        from . import plots
+
+        for k, d in enumerate(diagnoses):
+            figures[f"discrepancy_round{k + 1}"] = d.figure()
+        paths = plots.save_all(figures, args.figures)
+        _say(f"{len(paths)} figures in {args.figures}")
+    if args.json:
+        out = {"effects": effects, "diagnoses": [d.to_dict() for d in diagnoses]}
+        if stopped is not None:
+            out["stopped"] = stopped
+        print(json.dumps(out, indent=1, default=_json_default))
+    else:
+        print(report)
+    return EXIT_OK
+
+
+def _json_default(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return str(x)
+
+
+def _names(text: str) -> list[str]:
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
+# --------------------------------------------------------------------------
 # demo
 
 
@@ -509,6 +603,35 @@ def build_parser() -> argparse.ArgumentParser:
     pg.add_argument("--capacity", type=float, metavar="AH", help="capacity for coulomb counting (Ah)")
     pg.add_argument("--coulombic-efficiency", type=float, metavar="ETA", help="charging efficiency (default 1, or the campaign's)")
     s.set_defaults(func=cmd_simulate)
+
+    dg = command(
+        "diagnose", "find where a model and a campaign disagree and name the missing effect",
+        "Simulate the model on the campaign's fit and validate tests, say where the\n"
+        "residual lives (temperature, SoC band, direction and C-rate, rest/load, time\n"
+        "since the last direction change, frequency band) and score every candidate\n"
+        "effect (hysteresis, ocv_temperature, current_dependent_resistance,\n"
+        "missing_slow_branch, soc_dependent_time_constants, self_heating, soc_drift) on\n"
+        "the fit tests, judged on the held-out validate tests. It names the best\n"
+        "significant one, or 'none'. With --repair it adds the effect, refits jointly and\n"
+        "repeats until nothing significant is left.\n\n"
+        "--json prints {\"effects\": [{\"name\", \"score\", \"rms_before_mv\",\n"
+        "\"rms_after_mv\", ...}], \"diagnoses\": [...]}: effects in the order found, [] when\n"
+        "none (RMS on the held-out tests, or the fit tests when there are none).",
+        "lpvjax diagnose model.json data/my_cell",
+        "lpvjax diagnose model.json data/my_cell --repair -o repaired.json --json",
+        "lpvjax diagnose model.json data/my_cell --candidates hysteresis,soc_drift --figures figs/",
+    )
+    dg.add_argument("model", help="model file written by lpvjax fit")
+    dg.add_argument("campaign", help="campaign folder of the same cell")
+    dg.add_argument("--repair", action="store_true", help="add the named effects and refit (diagnose -> repair loop)")
+    dg.add_argument("-o", "--output", metavar="MODEL_JSON", help="with --repair: write the repaired model here")
+    dg.add_argument("--json", action="store_true", help="print JSON instead of the text report")
+    dg.add_argument("--rounds", type=int, default=3, help="with --repair: at most this many effects (default 3)")
+    dg.add_argument("--candidates", type=_names, default=None, metavar="A,B",
+                    help="comma-separated effects to score (default: all of the library)")
+    dg.add_argument("--max-steps", type=int, default=60, help="Levenberg-Marquardt steps of each joint refit")
+    dg.add_argument("--figures", metavar="FOLDER", help="write the discrepancy and before/after figures here")
+    dg.set_defaults(func=cmd_diagnose)
 
     pl = command(
         "plot", "figures of a model on a campaign",

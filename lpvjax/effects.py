@@ -70,8 +70,9 @@ class Signals(eqx.Module):
         temperature_c: the test's temperature (degC), scalar.
         initial_soc, capacity_ah, coulombic_efficiency: the test's, scalars.
         t_index, t_weight: the test's place on the model's temperature grid.
-        dlogr_dt: ``-d ln R_dc / dT`` (1/K) of the starting model at this temperature (SoC 0.5,
-            discharge; ``R_dc = R0 + sum R_k``): how much warmer means less resistance.
+        dlogr0_dt, dlogrb_dt: ``-d ln R / dT`` (1/K) of the starting model's series resistance
+            and of its summed branch resistances at this temperature (SoC 0.5, discharge): how
+            much less resistance a warmer cell has.
     """
 
     dt: Array
@@ -86,7 +87,8 @@ class Signals(eqx.Module):
     coulombic_efficiency: Array
     t_index: Array
     t_weight: Array
-    dlogr_dt: Array
+    dlogr0_dt: Array
+    dlogrb_dt: Array
 
     def at_temperature(self, table: Array) -> Array:
         """Interpolate a per-temperature-knot table (n_T, ...) at this test (the model's weights)."""
@@ -104,11 +106,6 @@ class Signals(eqx.Module):
 def _r0_t(sig: Signals, theta) -> Array:
     """Small-signal series resistance (ohm) at each sample."""
     return jnp.einsum("tds,ds->t", sig.h, theta[2])
-
-
-def _rdc_t(sig: Signals, theta) -> Array:
-    """DC resistance ``R0 + sum_k R_k`` (ohm) at each sample."""
-    return _r0_t(sig, theta) + jnp.einsum("tds,kds->t", sig.h, theta[1])
 
 
 def _rc_response(dt: Array, current: Array, tau: Array, r: Array) -> Array:
@@ -222,7 +219,7 @@ class Hysteresis(Effect):
     def starts(cls, model):
         return tuple(
             cls(_per_temperature(model, 5.0), _per_temperature(model, 1.0), jnp.asarray(np.log(g)), jnp.asarray(0.0))
-            for g in (10.0, 40.0, 150.0)
+            for g in (10.0, 100.0)
         )
 
     def check_data(self, tests):
@@ -317,8 +314,7 @@ class SlowBranch(Effect):
     @classmethod
     def starts(cls, model):
         slowest = float(np.exp(np.max(np.asarray(model.log_tau))))
-        taus = [t for t in (3.0 * slowest, 10.0 * slowest, 30.0 * slowest)]
-        return tuple(cls(jnp.asarray(np.log(t)), _per_temperature(model, 0.0)) for t in taus)
+        return tuple(cls(jnp.asarray(np.log(f * slowest)), _per_temperature(model, 0.0)) for f in (3.0, 30.0))
 
 
 class SocTimeConstants(Effect):
@@ -354,14 +350,16 @@ def _hat_weights(model: LPVModel, z: float) -> tuple[float, ...]:
 
 
 class SelfHeating(Effect):
-    """Self-heating: a lumped thermal state ``C_th dT/dt = i^2 R_dc - hA (T - T_amb)`` warms the cell.
+    """Self-heating: a lumped thermal state ``C_th dT/dt = P - hA (T - T_amb)`` warms the cell.
 
-    The warmer cell has less resistance: the electrical over-voltage is
-    scaled by ``exp(-k dT)`` with ``k = -d ln R_dc / dT`` of the model at the
-    test's temperature (:attr:`Signals.dlogr_dt`) — quasi-static, exact for
-    the ohmic part, a good reading for branches faster than the thermal
-    time constant ``C_th / hA``.  ``R_dc = R0 + sum R_k`` is the model's at
-    each sample; parameters ``hA`` (W/K) and ``C_th`` (J/K), log-scaled.
+    ``P = -i y`` (W) is the electrical power into the over-voltage (Joule
+    heat of the series resistance and of the branches, in the mean).  The
+    warmer cell has less resistance: the ohmic part ``-R0 i`` of the
+    over-voltage is scaled by ``exp(-k0 dT)``, the rest by ``exp(-kb dT)``,
+    with the starting model's ``k = -d ln R / dT`` (:class:`Signals`) —
+    quasi-static: exact for the ohmic part, a good reading for branches
+    faster than the thermal time constant ``C_th / hA``.  Parameters ``hA``
+    (W/K) and ``C_th`` (J/K), log-scaled.
     """
 
     log_ha: Array
@@ -370,14 +368,16 @@ class SelfHeating(Effect):
     stage: ClassVar[int] = 1
     summary: ClassVar[str] = "I^2 R self-heating through a lumped thermal state"
 
-    def temperature_rise(self, sig: Signals, theta) -> Array:
-        """Cell temperature above ambient (K) at each sample."""
+    def temperature_rise(self, y: Array, sig: Signals) -> Array:
+        """Cell temperature above ambient (K) at each sample, for electrical over-voltage ``y`` (V)."""
         ha, cth = jnp.exp(self.log_ha), jnp.exp(self.log_cth)
-        heat = sig.current**2 * _rdc_t(sig, theta)  # W
+        heat = -sig.current * y  # W
         return _rc_response(sig.dt, heat, cth / ha, 1.0 / ha)  # the thermal state is an RC branch
 
     def apply(self, y, sig, theta, ocv):
-        return y * jnp.exp(-sig.dlogr_dt * self.temperature_rise(sig, theta))
+        rise = self.temperature_rise(y, sig)
+        ohmic = -_r0_t(sig, theta) * sig.current
+        return ohmic * jnp.exp(-sig.dlogr0_dt * rise) + (y - ohmic) * jnp.exp(-sig.dlogrb_dt * rise)
 
     def physical(self):
         ha, cth = float(jnp.exp(self.log_ha)), float(jnp.exp(self.log_cth))
@@ -385,8 +385,7 @@ class SelfHeating(Effect):
 
     @classmethod
     def starts(cls, model):
-        return tuple(cls(jnp.asarray(np.log(ha)), jnp.asarray(np.log(ha * tau))) for ha in (0.1, 1.0)
-                     for tau in (300.0, 2000.0))
+        return tuple(cls(jnp.asarray(np.log(ha)), jnp.asarray(np.log(ha * 1000.0))) for ha in (0.1, 1.0))
 
 
 class SocDrift(Effect):
@@ -395,8 +394,10 @@ class SocDrift(Effect):
     The recorded current is the true one plus ``offset`` (A) and the
     capacity used for counting is ``(1 + capacity_error)`` times the true
     one, so the true SoC is ``z + offset t / (3600 Q) + capacity_error (z - z0)``
-    and the prediction gains ``OCV(z_true) - OCV(z) + R0 offset``.
-    Parameters in units of 10 mA and percent.
+    and the prediction gains ``OCV(z_true) - OCV(z)`` plus the model's
+    response to the missing constant current ``-offset`` from rest,
+    ``offset (R0 + sum_k R_k (1 - exp(-t / tau_k)))`` (resistances at each
+    sample).  Parameters in units of 10 mA and percent.
     """
 
     offset_10ma: Array
@@ -414,7 +415,10 @@ class SocDrift(Effect):
         temp = jnp.full_like(sig.z, sig.temperature_c)
         dz = self.soc_error(sig)
         shift = ocv(sig.z + dz, temp, extrapolate=True) - ocv(sig.z, temp, extrapolate=True)
-        return y + shift + _r0_t(sig, theta) * 0.01 * self.offset_10ma
+        tau = jnp.exp(theta[0])  # (n,)
+        rk = jnp.einsum("tds,kds->tk", sig.h, theta[1])
+        step = _r0_t(sig, theta) + jnp.sum(rk * (1.0 - jnp.exp(-sig.elapsed[:, None] / tau)), axis=1)
+        return y + shift + step * 0.01 * self.offset_10ma
 
     def physical(self):
         return {"current_offset_a": 0.01 * float(self.offset_10ma), "capacity_error": 0.01 * float(self.capacity_error_pct)}

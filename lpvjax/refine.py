@@ -135,19 +135,23 @@ class Batch(eqx.Module):
     initial_soc: Array
     capacity_ah: Array
     coulombic_efficiency: Array
-    dlogr_dt: Array
+    dlogr0_dt: Array
+    dlogrb_dt: Array
     log_interpolation: bool = eqx.field(static=True)
     n_samples: np.ndarray
     sources: tuple[str, ...] = eqx.field(static=True)
 
 
-def _dlogr_dt(model: LPVModel, temperature_c: float) -> float:
-    """``-d ln R_dc / dT`` (1/K) of ``model`` at SoC 0.5 on discharge (0 where R_dc is not positive)."""
-    r = []
+def _dlogr_dt(model: LPVModel, temperature_c: float) -> tuple[float, float]:
+    """``-d ln R / dT`` (1/K) of ``model``'s R0 and of its summed branch resistances, at SoC 0.5
+    on discharge (0 where a resistance is not positive)."""
+    vals = []
     for temp in (temperature_c - 0.5, temperature_c + 0.5):
         r0, rk, _ = model.resistances(jnp.asarray(0.5), jnp.asarray(temp), 1, extrapolate=True)
-        r.append(float(r0) + float(jnp.sum(rk)))
-    return float(-(np.log(r[1]) - np.log(r[0]))) if min(r) > 0 else 0.0
+        vals.append((float(r0), float(jnp.sum(rk))))
+    (a0, ab), (b0, bb) = vals
+    slope = lambda lo, hi: float(-(np.log(hi) - np.log(lo))) if min(lo, hi) > 0 else 0.0
+    return slope(a0, b0), slope(ab, bb)
 
 
 def make_batch(
@@ -210,7 +214,8 @@ def make_batch(
         initial_soc=jnp.asarray([float(t.initial_soc) for t in tests]),
         capacity_ah=jnp.asarray([float(t.capacity_ah) for t in tests]),
         coulombic_efficiency=jnp.asarray([float(t.coulombic_efficiency) for t in tests]),
-        dlogr_dt=jnp.asarray([slopes[temp] for temp in temps.tolist()]),
+        dlogr0_dt=jnp.asarray([slopes[temp][0] for temp in temps.tolist()]),
+        dlogrb_dt=jnp.asarray([slopes[temp][1] for temp in temps.tolist()]),
         log_interpolation=model.interpolation == "arrhenius",
         n_samples=np.array([t.n_samples for t in tests]),
         sources=tuple(t.source for t in tests),
@@ -248,7 +253,7 @@ def signals(batch: Batch) -> Signals:
     """The batch's per-test :class:`~lpvjax.effects.Signals` (leading axis: tests)."""
     b = batch
     return Signals(b.dt, b.current, b.z, b.elapsed, b.h, b.mask, b.temperature_c, b.initial_soc, b.capacity_ah,
-                   b.coulombic_efficiency, b.t_index, b.t_weight, b.dlogr_dt)
+                   b.coulombic_efficiency, b.t_index, b.t_weight, b.dlogr0_dt, b.dlogrb_dt)
 
 
 def batch_response(params: RefineParams, batch: Batch, ocv: OCVTable) -> Float[Array, "n_e N"]:
@@ -377,14 +382,22 @@ def make_problem(
     smooth_temperature: float = 1e-3,
     fit_initial_state: bool = False,
     fit_base: bool = True,
+    free_effects: Sequence[bool] | None = None,
+    free_spec: RefineParams | None = None,
 ) -> tuple[RefineParams, _Problem]:
     """``(free parameters, problem)`` for :func:`_problem_residuals`: all of ``params`` free, or only
-    its effects (and initial states) when ``fit_base`` is False."""
-    if fit_base:
+    its effects (and initial states) when ``fit_base`` is False; ``free_effects`` (one flag per
+    effect) then says which effects are free (default all).  ``free_spec`` (a RefineParams of
+    booleans, as for ``eqx.partition``) overrides both."""
+    if free_spec is not None:
+        free, frozen = eqx.partition(params, free_spec)
+    elif fit_base:
         free, frozen = params, None
     else:
+        flags = [True] * len(params.effects) if free_effects is None else list(free_effects)
         spec = RefineParams(False, False, False, fit_initial_state,
-                            jax.tree.map(eqx.is_inexact_array, tuple(params.effects)))
+                            tuple(jax.tree.map(lambda x, f=f: f and eqx.is_inexact_array(x), e)
+                                  for e, f in zip(params.effects, flags)))
         free, frozen = eqx.partition(params, spec)
     prob = _Problem(batch, jnp.asarray(float(smooth_soc)), jnp.asarray(float(smooth_temperature)),
                     jnp.asarray(1.0 if fit_initial_state else 0.0), ocv, frozen)

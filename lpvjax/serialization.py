@@ -4,6 +4,10 @@ A model file is a JSON object::
 
     {"format": "lpvjax-model", "version": 1, "model": {...fields...}, "metadata": {...}}
 
+An :class:`~lpvjax.effects.ExtendedModel` adds ``"effects": [{"name": ...,
+"parameters": {field: value}}, ...]`` to ``"model"`` (in the effects' own
+scaled units, as fitted); a plain model has no ``"effects"``.
+
 Floats are written by Python's shortest round-trip repr, so loading a saved
 model reproduces it bit for bit.  A file of another format or version, or
 one with a missing or misshapen field, is a clear error.
@@ -11,6 +15,7 @@ one with a missing or misshapen field, is a clear error.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -19,6 +24,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
+from .effects import EFFECTS, ExtendedModel, split_model
 from .errors import LpvjaxError
 from .model import LPVModel
 
@@ -31,19 +37,71 @@ class ModelFileError(LpvjaxError):
     """A model file cannot be read."""
 
 
-def save_model(model: LPVModel, path: str | os.PathLike, metadata: dict[str, Any] | None = None) -> Path:
-    """Write ``model`` (and JSON-able ``metadata``) to ``path``; returns the path."""
+def save_model(model: LPVModel | ExtendedModel, path: str | os.PathLike, metadata: dict[str, Any] | None = None) -> Path:
+    """Write ``model`` (plain or extended; and JSON-able ``metadata``) to ``path``; returns the path."""
     path = Path(path)
+    model, effects = split_model(model)
     body = {f: np.asarray(getattr(model, f)).tolist() for f in _FIELDS}
     body["temperature_interpolation"] = model.interpolation
     body["soc_range"] = list(model.soc_range)
+    if effects:
+        body["effects"] = [
+            {"name": e.name,
+             "parameters": {f.name: (np.asarray(v).tolist() if not f.metadata.get("static") else
+                                     (list(v) if isinstance(v, tuple) else v))
+                            for f in dataclasses.fields(e) for v in (getattr(e, f.name),)}}
+            for e in effects
+        ]
     doc = {"format": FORMAT, "version": VERSION, "model": body, "metadata": metadata or {}}
     path.write_text(json.dumps(doc) + "\n")
     return path
 
 
-def load_model(path: str | os.PathLike) -> tuple[LPVModel, dict[str, Any]]:
-    """Read a model file written by :func:`save_model`; returns ``(model, metadata)``."""
+def _load_effects(path: Path, entries, model: LPVModel):
+    if not isinstance(entries, list):
+        raise ModelFileError(f"{path}: field 'model.effects' must be a list of effects.")
+    out = []
+    for k, entry in enumerate(entries):
+        name = entry.get("name") if isinstance(entry, dict) else None
+        if name not in EFFECTS:
+            raise ModelFileError(
+                f"{path}: model.effects[{k}] names effect {name!r}, which this lpvjax does not know; known: "
+                f"{', '.join(EFFECTS)}."
+            )
+        cls = EFFECTS[name]
+        values = entry.get("parameters")
+        fields = dataclasses.fields(cls)
+        if not isinstance(values, dict) or set(values) != {f.name for f in fields}:
+            raise ModelFileError(
+                f"{path}: model.effects[{k}] ({name}) must give exactly the parameters "
+                f"{[f.name for f in fields]}; the file is incomplete or damaged."
+            )
+        kwargs = {}
+        for f in fields:
+            v = values[f.name]
+            if f.metadata.get("static"):
+                kwargs[f.name] = tuple(v) if isinstance(v, list) else v
+                continue
+            a = np.asarray(v, np.float64)
+            if not np.all(np.isfinite(a)):
+                raise ModelFileError(f"{path}: model.effects[{k}] ({name}).{f.name} holds NaN or inf.")
+            kwargs[f.name] = jnp.asarray(a)
+        eff = cls(**kwargs)
+        ref = cls.starts(model)[0]
+        for f in fields:
+            if not f.metadata.get("static") and np.shape(getattr(eff, f.name)) != np.shape(getattr(ref, f.name)):
+                raise ModelFileError(
+                    f"{path}: model.effects[{k}] ({name}).{f.name} has shape {np.shape(getattr(eff, f.name))}, "
+                    f"expected {np.shape(getattr(ref, f.name))} for this model's grid."
+                )
+        out.append(eff)
+    return ExtendedModel(model, tuple(out))
+
+
+def load_model(path: str | os.PathLike) -> tuple[LPVModel | ExtendedModel, dict[str, Any]]:
+    """Read a model file written by :func:`save_model`; returns ``(model, metadata)``.
+
+    The model is an :class:`~lpvjax.effects.ExtendedModel` when the file has effects."""
     path = Path(path)
     try:
         doc = json.loads(path.read_text())
@@ -84,4 +142,6 @@ def load_model(path: str | os.PathLike) -> tuple[LPVModel, dict[str, Any]]:
     if not (isinstance(rng, list) and len(rng) == 2 and all(isinstance(x, (int, float)) for x in rng)):
         raise ModelFileError(f"{path}: field 'model.soc_range' is missing or not [low, high].")
     model = LPVModel(*(jnp.asarray(arrays[f]) for f in _FIELDS), str(interp), (float(rng[0]), float(rng[1])))
+    if "effects" in body:
+        model = _load_effects(path, body["effects"], model)
     return model, dict(doc.get("metadata") or {})
