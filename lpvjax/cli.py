@@ -81,6 +81,7 @@ def cmd_fit(args) -> int:
         period_s=args.period,
         order_rule=args.order_rule,
         progress=_say,
+        stabilise=args.stabilise,
     )
     _print_fit(fit)
     model, kind, status = fit.model, "subspace", None
@@ -376,11 +377,11 @@ def cmd_diagnose(args) -> int:
         report = d.format()
         effects = []
         if d.best != "none":
-            c = d.candidate(d.best)
-            effects.append({"name": c.name, "score": c.score, "bic_gain": c.bic_gain,
-                            "rms_before_mv": c.held_rms_before_mv if np.isfinite(c.held_rms_before_mv) else c.fit_rms_before_mv,
-                            "rms_after_mv": c.held_rms_after_mv if np.isfinite(c.held_rms_after_mv) else c.fit_rms_after_mv,
-                            "parameters": c.parameters, "note": "linearised refit; run with --repair for the full refit"})
+            c, r = d.candidate(d.best), d.repair_of(d.best)
+            effects.append({"name": c.name, "score": c.refit_score, "linearised_score": c.score,
+                            "bic_gain": c.bic_gain, "rms_before_mv": r.rms_before_mv, "rms_after_mv": r.rms_after_mv,
+                            "parameters": r.parameters, "status": r.status,
+                            "note": "one round; --repair adds it and looks for more"})
         stopped = None
     if args.figures:
         from . import plots
@@ -546,6 +547,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--period", type=float, default=1.0, help="identification sampling period in s (default 1)")
     f.add_argument("--block-rows", type=int, default=40, help="subspace block rows i (default 40)")
     f.add_argument("--method", choices=("n4sid", "moesp"), default="n4sid", help="subspace method (default n4sid)")
+    f.add_argument("--stabilise", action="store_true",
+                   help="move eigenvalues outside (0, 1) inside and refit B, D (data with SoC drift)")
     f.add_argument("--refine", action="store_true", help="refine all temperatures jointly after identification")
     f.add_argument("--max-steps", type=int, default=100, help="Levenberg-Marquardt step budget for --refine")
     f.add_argument("-o", "--output", metavar="MODEL_JSON", required=True, help="model file to write (JSON)")

@@ -12,7 +12,11 @@
 - :func:`find_effects` runs diagnose -> name -> add -> refit -> report
   until nothing significant is left.
 
-Significance.  A candidate counts only if both hold:
+Scoring and significance.  Every candidate is first scored cheaply by a
+linearised joint refit (variable projection, :class:`_Linearisation`); the
+best few with a positive score and a positive information criterion are then
+*confirmed* by a full joint refit (:func:`repair`).  An effect is named only
+if, after its refit, both hold:
 
 1. an information criterion on the fit tests:
    ``N_eff ln(SSE_before / SSE_after) - k ln(N_eff) > bic_margin``, where
@@ -24,11 +28,13 @@ Significance.  A candidate counts only if both hold:
 2. the held-out RMS error falls by at least ``min_improvement`` (default 5 %)
    — on the fit tests when a campaign has no validate tests.
 
-When no candidate passes, the answer is ``"none"``.
+Of those, the one with the lowest held-out RMS error is named; when none
+passes, the answer is ``"none"``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -142,6 +148,9 @@ class Candidate(eqx.Module):
         skipped: why it was not scored (the data cannot identify it), or ``None``.
         model: the model the score was simulated with (base after the linearised step, plus
             the effect); ``None`` if skipped.
+        refit_score, refit_bic_gain: for the contenders that :func:`diagnose` confirmed by a
+            full joint refit, the relative fall of the held-out RMS and the information
+            criterion after it (NaN otherwise); ``significant`` then refers to them.
     """
 
     name: str = eqx.field(static=True)
@@ -158,9 +167,12 @@ class Candidate(eqx.Module):
     effect: Effect | None
     skipped: str | None = eqx.field(static=True, default=None)
     model: object = None
+    refit_score: float = float("nan")
+    refit_bic_gain: float = float("nan")
 
     def to_dict(self) -> dict:
-        out = {k: getattr(self, k) for k in ("name", "score", "significant", "bic_gain", "n_parameters",
+        out = {k: getattr(self, k) for k in ("name", "score", "refit_score", "significant", "bic_gain",
+                                              "refit_bic_gain", "n_parameters",
                                               "fit_rms_before_mv", "fit_rms_after_mv", "held_rms_before_mv",
                                               "held_rms_after_mv", "skipped")}
         out["parameters"] = self.parameters
@@ -168,17 +180,18 @@ class Candidate(eqx.Module):
 
 
 class _Linearisation:
-    """What a refit of the model's resistances could absorb, linearised, on the fit tests.
+    """What a refit of the model's own parameters could absorb, linearised, on the fit tests.
 
-    The model's over-voltage is linear in its branch and series resistances at the SoC nodes
-    (for tests at its temperature knots, as fit tests are).  ``J`` is the Jacobian of the
-    refinement residuals (:mod:`lpvjax.refine`) with respect to the relative changes ``d``
-    of those resistances (``R -> R (1 + d)``), ``J = U S V^T``.  A candidate effect is
-    fitted to ``P (r - g)``: its residual with the part the resistances could absorb
-    projected off (variable projection, ``P = I - U U^T``); then the resistances take the
-    matching least-squares step, exact up to the small smoothness penalties.  Time
-    constants and effects already in the model stay fixed here (the repair refits all).
-    One Jacobian serves every candidate.
+    ``J`` is the Jacobian of the refinement residuals (:mod:`lpvjax.refine`) with respect
+    to the relative changes ``d`` of the model's branch and series resistances at the SoC
+    nodes (``R -> R (1 + d)``: the over-voltage is linear in the resistances for tests at
+    the temperature knots, as fit tests are, so that step is exact up to the small
+    smoothness penalties), ``J = U S V^T``.  A candidate effect is fitted to ``P (r - g)``:
+    its residual with the part the resistances could absorb projected off (variable
+    projection, ``P = I - U U^T``); then the resistances take the matching least-squares
+    step.  Time constants are left out (their steps are far from linear: including them
+    made the scores worse) and so are effects already in the model; the confirming refit
+    (:func:`repair`) frees them all.  One Jacobian serves every candidate.
     """
 
     def __init__(self, model, fit: list[Test], ocv: OCVTable):
@@ -326,7 +339,12 @@ def score_candidate(
     for fraction in (1.0, 0.5, 0.0):
         cand = linear.model_with(fitted, step, fraction)
         res = residuals_v(cand, fit, ocv)
-        trials.append((_sse(res), fraction, cand, res))
+        if np.isfinite(sse := _sse(res)):
+            trials.append((sse, fraction, cand, res))
+    if not trials:
+        nan = float("nan")
+        return Candidate(name, cls.summary, -np.inf, False, nan, probe.n_parameters, _rms_mv(base_fit), nan,
+                         _rms_mv(base_held), nan, {}, None, "its fit diverged (non-finite simulation)")
     sse1, _, ext, after_fit = min(trials, key=lambda x: x[0])
     after_held = residuals_v(ext, held, ocv)
     sse0 = _sse(base_fit)
@@ -336,6 +354,7 @@ def score_candidate(
     fit0, fit1 = _rms_mv(base_fit), _rms_mv(after_fit)
     held0, held1 = _rms_mv(base_held), _rms_mv(after_held)
     score = 1.0 - (held1 / held0 if held else fit1 / fit0)
+    score = score if np.isfinite(score) else -np.inf
     significant = bool(bic > bic_margin and score >= min_improvement)
     added = ext.effects[-1]
     return Candidate(name, cls.summary, float(score), significant, float(bic), int(k), fit0, fit1, held0, held1,
@@ -356,6 +375,7 @@ class Diagnosis(eqx.Module):
         localisation: where the residual lives (:class:`lpvjax.localise.Localisation`).
         fit_rms_mv, held_rms_mv: the model's RMS error (mV) on the fit and held-out tests.
         fit_sources, held_sources: which tests were used for what.
+        repairs: the full joint refits of the contenders (:class:`Repair`), best first.
     """
 
     best: str = eqx.field(static=True)
@@ -365,6 +385,11 @@ class Diagnosis(eqx.Module):
     held_rms_mv: float
     fit_sources: tuple[str, ...] = eqx.field(static=True)
     held_sources: tuple[str, ...] = eqx.field(static=True)
+    repairs: tuple = ()
+
+    def repair_of(self, name: str):
+        """The confirming refit of contender ``name``, or ``None``."""
+        return next((r for r in self.repairs if r.effect == name), None)
 
     def candidate(self, name: str) -> Candidate:
         for c in self.candidates:
@@ -377,13 +402,14 @@ class Diagnosis(eqx.Module):
         lines = [self.localisation.format(), "",
                  f"candidate effects (fitted alone to the residual of {len(self.fit_sources)} fit tests, judged "
                  f"on {len(self.held_sources)} held-out tests):"]
-        head = ["effect", "score", "BIC gain", "k", "fit RMS/mV", "held-out RMS/mV", "significant"]
+        head = ["effect", "score", "refit", "BIC gain", "k", "fit RMS/mV", "held-out RMS/mV", "significant"]
         rows = []
         for c in self.candidates:
             if c.skipped:
-                rows.append([c.name, "-", "-", str(c.n_parameters), "-", "-", f"skipped: {c.skipped}"])
+                rows.append([c.name, "-", "-", "-", str(c.n_parameters), "-", "-", f"skipped: {c.skipped}"])
                 continue
-            rows.append([c.name, f"{c.score:+.3f}", f"{c.bic_gain:.1f}", str(c.n_parameters),
+            rows.append([c.name, f"{c.score:+.3f}", "-" if not np.isfinite(c.refit_score) else f"{c.refit_score:+.3f}",
+                         f"{c.bic_gain:.1f}", str(c.n_parameters),
                          f"{c.fit_rms_before_mv:.3f} -> {c.fit_rms_after_mv:.3f}",
                          "-" if not np.isfinite(c.held_rms_before_mv)
                          else f"{c.held_rms_before_mv:.3f} -> {c.held_rms_after_mv:.3f}",
@@ -391,6 +417,7 @@ class Diagnosis(eqx.Module):
         widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
         for r in [head, ["-" * w for w in widths], *rows]:
             lines.append("  ".join(x.ljust(w) for x, w in zip(r, widths)))
+        lines.append("score: linearised refit (variable projection); refit: full joint refit of the contenders")
         lines.append(f"named: {self.best}")
         return "\n".join(lines)
 
@@ -430,6 +457,9 @@ def diagnose(
     bic_margin: float = 10.0,
     min_improvement: float = 0.05,
     max_steps: int = 40,
+    confirm: int = 3,
+    confirm_ratio: float = 0.25,
+    refit_steps: int = 60,
 ) -> Diagnosis:
     """Localise ``model``'s residual on ``tests`` and name the missing effect (or ``"none"``).
 
@@ -443,6 +473,13 @@ def diagnose(
             explicitly, an effect the data cannot identify is an error.
         bic_margin, min_improvement: the significance thresholds (module docstring).
         max_steps: Levenberg-Marquardt steps per candidate fit.
+        confirm, confirm_ratio, refit_steps: the candidates with a positive linearised score
+            and information criterion whose score is at least ``confirm_ratio`` of the best
+            (at most ``confirm`` of them) are confirmed by a full joint refit (:func:`repair`,
+            ``refit_steps`` LM steps); of those significant after it (module docstring), the
+            one with the lowest held-out RMS is named.  Effects that mimic each other in the
+            linearised score are told apart here.  ``confirm=0`` names by the linearised
+            criteria alone (fast, less reliable).
     """
     tests = list(tests)
     fit, held = split_tests(tests)
@@ -464,9 +501,29 @@ def diagnose(
                               bic_margin=bic_margin, min_improvement=min_improvement, max_steps=max_steps,
                               strict=strict) for n in candidates]
     scored.sort(key=lambda c: (c.skipped is not None, -c.score))
-    best = next((c.name for c in scored if c.significant), "none")
+    if confirm <= 0:  # no confirmation: the linearised criteria decide
+        best = next((c.name for c in scored if c.significant), "none")
+        return Diagnosis(best, tuple(scored), loc, _rms_mv(base_fit), _rms_mv(base_held),
+                         tuple(t.source for t in fit), tuple(t.source for t in held))
+    promising = [c for c in scored if c.score > 0 and c.bic_gain > bic_margin]
+    contenders = [c for c in promising if c.score >= confirm_ratio * promising[0].score][:confirm]
+    n_eff, sse0 = effective_samples(base_fit), _sse(base_fit)
+    repairs = []
+    scored = [dataclasses.replace(c, significant=False) for c in scored]
+    for c in contenders:
+        r = repair(model, tests, ocv, c.name, candidate=c, max_steps=refit_steps)
+        repairs.append(r)
+        gain = 1.0 - r.rms_after_mv / r.rms_before_mv
+        sse1 = _sse(r.residual_after_v[: len(fit)])
+        bic = n_eff * float(np.log(sse0 / max(sse1, 1e-300))) - c.n_parameters * float(np.log(n_eff))
+        k = [x.name for x in scored].index(c.name)
+        scored[k] = dataclasses.replace(scored[k], refit_score=float(gain), refit_bic_gain=float(bic),
+                                        significant=bool(gain >= min_improvement and bic > bic_margin))
+    confirmed = sorted((c for c in scored if c.significant), key=lambda c: -c.refit_score)
+    best = confirmed[0].name if confirmed else "none"
+    repairs.sort(key=lambda r: r.rms_after_mv)
     return Diagnosis(best, tuple(scored), loc, _rms_mv(base_fit), _rms_mv(base_held),
-                     tuple(t.source for t in fit), tuple(t.source for t in held))
+                     tuple(t.source for t in fit), tuple(t.source for t in held), tuple(repairs))
 
 
 # --------------------------------------------------------------------------
@@ -543,15 +600,17 @@ def repair(
     effect: str | Effect,
     *,
     diagnosis: Diagnosis | None = None,
+    candidate: Candidate | None = None,
     max_steps: int = 60,
     smooth_soc: float = 1e-3,
     smooth_temperature: float = 1e-3,
 ) -> Repair:
     """Add ``effect`` to ``model``, refit the base model and every effect jointly, report the gap.
 
-    ``effect`` is a library name (its starting parameters are fitted to the residual first,
-    or taken from ``diagnosis`` when it scored it) or an :class:`~lpvjax.effects.Effect`.
-    The refit uses the fit tests; the gap is reported on the fit and held-out tests.
+    ``effect`` is a library name (the refit starts from its scored candidate: from
+    ``candidate``, from ``diagnosis``, or scored here) or an :class:`~lpvjax.effects.Effect`.
+    When ``diagnosis`` already confirmed the effect by a refit, that refit is returned.  The
+    refit uses the fit tests; the gap is reported on the fit and held-out tests.
     """
     tests = list(tests)
     fit, held = split_tests(tests)
@@ -564,14 +623,20 @@ def repair(
     else:
         name = str(effect)
         effect_class(name)
-        cand = None
-        if diagnosis is not None and any(c.name == name for c in diagnosis.candidates):
+        done = None
+        if diagnosis is not None and (done := diagnosis.repair_of(name)) is not None:
+            if not done.status.startswith("max-steps"):
+                return done
+            start, extended = next(e for e in done.model.effects if e.name == name), done.model  # go on from it
+        cand = candidate if candidate is not None and candidate.name == name else None
+        if cand is None and diagnosis is not None and any(c.name == name for c in diagnosis.candidates):
             cand = diagnosis.candidate(name)
-        if cand is None or cand.model is None:
-            cand = score_candidate(model, name, fit, held, ocv)
-        start, extended = cand.effect, cand.model  # the linearised joint step: a close start
+        if done is None:
+            if cand is None or cand.model is None:
+                cand = score_candidate(model, name, fit, held, ocv)
+            start, extended = cand.effect, cand.model  # the linearised joint step: a close start
     if start.name in [e.name for e in effects]:
-        raise DiagnoseError(f"the model already has the effect {start.name!r}.")
+        raise DiagnoseError(f"the model already has the effect {start.name!r}; repair the model without it.")
     r = refine(extended, fit, ocv, max_steps=max_steps, smooth_soc=smooth_soc, smooth_temperature=smooth_temperature,
                interpolation=None)
     repaired = r.model if isinstance(r.model, ExtendedModel) else extended
@@ -611,7 +676,8 @@ class Workflow(eqx.Module):
         out = []
         for d, r in zip(self.diagnoses, self.repairs):
             c = d.candidate(r.effect)
-            out.append({"name": r.effect, "score": c.score, "bic_gain": c.bic_gain,
+            out.append({"name": r.effect, "score": c.refit_score if np.isfinite(c.refit_score) else c.score,
+                        "linearised_score": c.score, "bic_gain": c.bic_gain,
                         "rms_before_mv": r.rms_before_mv, "rms_after_mv": r.rms_after_mv,
                         "fit_rms_before_mv": r.fit_rms_before_mv, "fit_rms_after_mv": r.fit_rms_after_mv,
                         "parameters": r.parameters, "status": r.status})

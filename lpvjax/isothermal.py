@@ -227,6 +227,7 @@ def identify_isothermal(
     period_s: float | None = 1.0,
     order_rule: str = "noise-floor",
     check: bool = True,
+    stabilise: bool = False,
 ) -> IsothermalResult:
     """Identify the isothermal LPV model of ``tests`` (all at one soak temperature).
 
@@ -245,6 +246,9 @@ def identify_isothermal(
             averaged down to it (anti-aliasing), data sampled slower keep their
             own period. ``None`` keeps the slowest test's period.
         check: run the persistence-of-excitation check first.
+        stabilise: move real eigenvalues outside (0, 1) inside and refit B, D (see
+            :func:`lpvjax.subspace.identify`): for data with SoC drift, whose slowest mode
+            otherwise comes out as an integrator with no RC reading.
 
     The model's eigenvalues within 1e-3 of 1 (time constants above ~1000
     samples) trigger a warning that suggests a longer period.
@@ -271,7 +275,7 @@ def identify_isothermal(
             z=np.concatenate([p.z for p in data]),
         )
     us, ys = [p.mu for p in data], [p.y[:, None] for p in data]
-    kw = dict(block_rows=block_rows, method=method)
+    kw = dict(block_rows=block_rows, method=method, stabilise=stabilise)
     if order is None:
         # singular values first, order on the host; an order whose A comes out too unstable to
         # fit B and D is lowered (reported in the notes), as the paper also met

@@ -98,6 +98,7 @@ def fit_campaign(
     period_s: float | None = 1.0,
     order_rule: str = "noise-floor",
     progress: Callable[[str], None] | None = None,
+    stabilise: bool = False,
 ) -> CampaignFit:
     """Identify every temperature of ``campaign`` and interpolate into one LPV model.
 
@@ -106,8 +107,10 @@ def fit_campaign(
     order and the temperatures that chose otherwise are identified again
     with it.  Where that order gives no RC reading at some temperature
     (complex, non-positive or unstable eigenvalues, as the paper met), the
-    order is lowered step by step, and each step is reported.  ``soc_knots`` default to every 10 % inside the SoC range that
-    all temperatures cover.
+    order is lowered step by step, and each step is reported.  ``soc_knots`` default to every
+    10 % inside the SoC range that all temperatures cover.  ``stabilise`` moves real
+    eigenvalues outside (0, 1) inside at every temperature (see
+    :func:`lpvjax.subspace.identify`), for data with SoC drift.
     """
     ocv = campaign_ocv(campaign)
     fit_tests = campaign.select(role="fit")
@@ -122,6 +125,7 @@ def fit_campaign(
         results[temp] = identify_isothermal(
             campaign.select(role="fit", temperature_c=temp), ocv, knots, order=order,
             max_order=max_order, block_rows=block_rows, method=method, period_s=period_s, order_rule=order_rule,
+            stabilise=stabilise,
         )
     votes = tuple((temp, results[temp].model.order) for temp in temps)
 
@@ -135,6 +139,7 @@ def fit_campaign(
             out[temp] = identify_isothermal(
                 campaign.select(role="fit", temperature_c=temp), ocv, knots, order=o,
                 max_order=max_order, block_rows=block_rows, method=method, period_s=period_s,
+                stabilise=stabilise,
             )
         return out
 

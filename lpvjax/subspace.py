@@ -468,6 +468,25 @@ def _ls_normal(u, y, lag0, aj, cj, lyap: bool) -> np.ndarray:
     return np.asarray(carry[1])
 
 
+def _stabilised(a: np.ndarray, n_samples: int) -> np.ndarray:
+    """``A`` with its real eigenvalues outside ``(0, 1)`` moved inside (see ``identify(stabilise=)``)."""
+    lam, vec = np.linalg.eig(a)
+    real = np.abs(lam.imag) <= 1e-12 * np.maximum(np.abs(lam), 1.0)
+    hi, lo = 1.0 - 1.0 / max(n_samples, 2), 1e-3
+    bad = real & ((lam.real >= hi) | (lam.real <= 0.0))
+    if not bad.any():
+        return a
+    new = lam.copy()
+    new[bad] = np.where(lam.real[bad] >= hi, hi, lo)
+    warnings.warn(
+        f"stabilise: eigenvalue(s) {np.round(lam.real[bad], 6).tolist()} of A moved to "
+        f"{np.round(new.real[bad], 6).tolist()}; B, D and x0 refitted for that A",
+        SubspaceWarning,
+        stacklevel=4,
+    )
+    return np.real(vec @ np.diag(new) @ np.linalg.inv(vec))
+
+
 def _fit_bdx0(us, ys, lag0s, a: np.ndarray, c: np.ndarray, lyap: bool | None = None):
     """``B``, ``D`` and per-experiment ``x0`` by least squares on simulated regressors.
 
@@ -607,6 +626,7 @@ def identify(
     order_rule: Literal["gap", "threshold", "noise-floor"] = "gap",
     threshold: float = 1e-3,
     max_order: int | None = None,
+    stabilise: bool = False,
 ) -> SubspaceResult:
     """Identify ``x[k+1] = A x[k] + B u[k]``, ``y[k] = C x[k] + D u[k]`` by subspace methods.
 
@@ -626,6 +646,14 @@ def identify(
     order_rule, threshold, max_order
         Passed to :func:`choose_order` when ``order is None`` (``max_order`` defaults to
         ``(block_rows - 1) * l``).
+    stabilise
+        Move eigenvalues of ``A`` that are real and not in ``(0, 1)`` into it (to ``1 - 1/N``,
+        a time constant as long as the longest experiment, or to a small positive value)
+        and refit ``B``, ``D`` and ``x0`` by least squares for that ``A``, with a
+        :class:`SubspaceWarning` naming them.  For data whose slowest mode comes out as an
+        integrator (SoC drift from a current-sensor offset, an OCV error): the RC reading
+        then exists and refinement or the discrepancy workflow can take over.  Complex
+        eigenvalues are left alone.
 
     Returns
     -------
@@ -642,10 +670,10 @@ def identify(
     """
     with single_thread_lapack():
         return _identify(inputs, outputs, order, block_rows, method, order_rule, threshold,
-                         max_order)
+                         max_order, stabilise)
 
 
-def _identify(inputs, outputs, order, block_rows, method, order_rule, threshold, max_order):
+def _identify(inputs, outputs, order, block_rows, method, order_rule, threshold, max_order, stabilise=False):
     us, ys = _as_experiments(inputs, outputs)
     seq = isinstance(inputs, (list, tuple))
     i = _check_block_rows(block_rows)
@@ -742,6 +770,8 @@ def _identify(inputs, outputs, order, block_rows, method, order_rule, threshold,
             f"A or C came out non-finite (order={order}, block_rows={i}): the order is probably "
             "larger than the data support (near-zero singular values); choose a smaller order"
         )
+    if stabilise:
+        a_np = _stabilised(a_np, max(lengths))
     rho = float(np.max(np.abs(np.linalg.eigvals(a_np))))
     if rho > 1.0:
         growth = max(lengths) * math.log(rho)

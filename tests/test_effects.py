@@ -1,0 +1,131 @@
+"""The effects library against the independent NumPy truth simulator (lpvjax.synthetic)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import lpvjax
+from lpvjax import synthetic as S
+from lpvjax._sensitivity import _scan, isothermal_response
+from lpvjax.data import make_test
+from lpvjax.effects import EFFECTS, ExtendedModel, Hysteresis, effect_class
+from lpvjax.errors import LpvjaxError
+from lpvjax.refine import refine
+from lpvjax.serialization import ModelFileError, load_model, save_model
+
+TEMPS = (5.0, 45.0)
+PARAMS = S.a123_like_params(TEMPS)
+# an entropic table linear between the model's SoC nodes, so that the lpvjax counterpart is exact
+ENTROPIC = S.EntropicOCV(
+    soc_knots=tuple(np.round(np.linspace(0.0, 1.0, 11), 10)),
+    dudt_v_per_k=tuple(1e-4 * np.array([-3, -1, 0.5, 1, 1.5, 2, 1.5, 1.2, 1, 1, 1.5])),
+)
+
+
+def _truth_test(effects, temp, seed=3):
+    t, i = S.pulse_profile(PARAMS.capacity_ah, seed=seed, dt_s=1.0)
+    v, info = S.simulate_cell(PARAMS, t, i, temperature_c=temp, initial_soc=0.9, effects=effects,
+                              initial_hysteresis=-1.0)
+    return make_test(t, info.measured_current_a, v, temperature_c=temp, initial_soc=0.9,
+                     capacity_ah=PARAMS.capacity_ah, coulombic_efficiency=PARAMS.coulombic_efficiency)
+
+
+def _rms_mv(a, b):
+    return 1e3 * float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2)))
+
+
+# (synthetic effect, its size must exceed this RMS in mV, tolerated lpvjax-vs-truth RMS in mV at 5 degC)
+CASES = {
+    "hysteresis": (S.Effects.only("hysteresis"), 5.0, 1e-3),
+    "entropic": (S.Effects(entropic=ENTROPIC), 1.0, 1e-3),
+    "butler_volmer": (S.Effects.only("butler_volmer"), 1.0, 1e-3),
+    "slow_branch": (S.Effects.only("slow_branch"), 1.0, 1e-3),
+    "soc_time_constants": (S.Effects.only("soc_time_constants"), 0.3, 2e-3),
+    "sensor_offset": (S.Effects.only("sensor_offset"), 0.5, 0.05),
+    "self_heating": (S.Effects.only("self_heating"), 2.0, 0.4),  # quasi-static reading (documented)
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_extended_model_reproduces_the_truth_cell(case):
+    """The lpvjax counterpart of each hidden effect, with the truth's parameters, reproduces the NumPy
+    truth cell; without it the plain truth model misses by much more."""
+    effects, size_mv, tol_mv = CASES[case]
+    ext = S.true_model(PARAMS, TEMPS, effects=effects)
+    plain = S.true_model(PARAMS, TEMPS)
+    assert isinstance(ext, ExtendedModel) and len(ext.effects) == 1
+    test = _truth_test(effects, 5.0)
+    v_ext = lpvjax.simulate(ext, test, PARAMS.ocv).voltage_v
+    v_plain = lpvjax.simulate(plain, test, PARAMS.ocv).voltage_v
+    assert _rms_mv(v_plain, test.voltage_v) > size_mv
+    assert _rms_mv(v_ext, test.voltage_v) < tol_mv
+
+
+def test_plain_truth_model_is_exact():
+    test = _truth_test(S.Effects(), 45.0)
+    v = lpvjax.simulate(S.true_model(PARAMS, TEMPS), test, PARAMS.ocv).voltage_v
+    assert _rms_mv(v, test.voltage_v) < 1e-6
+
+
+def test_extended_simulation_without_effects_equals_plain_simulation():
+    model = S.true_model(PARAMS, TEMPS)
+    test = _truth_test(S.Effects.only("hysteresis"), 5.0)
+    a = lpvjax.simulate(model, test, PARAMS.ocv).voltage_v
+    b = lpvjax.simulate(ExtendedModel(model, ()), test, PARAMS.ocv).voltage_v
+    np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-12)
+
+
+def test_log_tau_shift_jvp_matches_autodiff():
+    rng = np.random.default_rng(0)
+    n_s, n, s1 = 400, 2, 3
+    dt, cur = jnp.ones(n_s), jnp.asarray(rng.uniform(-3, 3, n_s))
+    h = jnp.asarray(rng.uniform(0, 1, (n_s, 2, s1)))
+    theta = (jnp.log(jnp.array([10.0, 100.0])), jnp.asarray(rng.uniform(1e-3, 1e-2, (n, 2, s1))),
+             jnp.asarray(rng.uniform(1e-3, 1e-2, (2, s1))), jnp.array([0.01, -0.005]),
+             jnp.asarray(0.3 * rng.standard_normal((n_s, n))))
+    j_auto = jax.jacfwd(lambda p: _scan(p, dt, cur, h, False)[0])(theta)
+    j_custom = jax.jacfwd(lambda p: isothermal_response(p, dt, cur, h))(theta)
+    for a, b in zip(j_auto, j_custom):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-12 * float(jnp.max(jnp.abs(a))) + 1e-15)
+
+
+def test_refine_fits_an_effect_jointly_and_alone():
+    """From hysteresis parameters 40 % off, refinement recovers the truth's (M, M0, gamma)."""
+    effects = S.Effects.only("hysteresis")
+    truth = S.true_model(PARAMS, TEMPS, effects=effects)
+    tests = [_truth_test(effects, temp, seed=k) for k, temp in enumerate(TEMPS)]
+    h = truth.effects[0]
+    start = ExtendedModel(truth.base, (Hysteresis(h.m_mv * 0.6, h.m0_mv * 1.4, h.log_gamma + 0.4, h.h0_atanh),))
+    for fit_base in (False, True):
+        res = refine(start, tests, PARAMS.ocv, fit_base=fit_base, max_steps=60, smooth_soc=0.0, smooth_temperature=0.0)
+        got = res.model.effects[0].physical()
+        np.testing.assert_allclose(got["M_v"], 0.015, rtol=2e-3)
+        np.testing.assert_allclose(got["M0_v"], 0.003, rtol=1e-2)
+        assert got["gamma"] == pytest.approx(40.0, rel=1e-2)
+        assert max(res.rms_after_mv) < 1e-2
+    # the base model did not move when it was frozen
+    frozen = refine(start, tests, PARAMS.ocv, fit_base=False, max_steps=5)
+    np.testing.assert_allclose(np.asarray(frozen.model.base.r0_coef), np.asarray(truth.base.r0_coef), rtol=1e-12,
+                               atol=1e-15)  # (through the log node values and back)
+
+
+def test_extended_model_file_round_trip(tmp_path):
+    base = S.true_model(PARAMS, TEMPS)
+    ext = ExtendedModel(base, tuple(cls.starts(base)[0] for cls in EFFECTS.values()))
+    path = save_model(ext, tmp_path / "m.json", {"kind": "test"})
+    back, meta = load_model(path)
+    assert isinstance(back, ExtendedModel) and back.effect_names == ext.effect_names and meta == {"kind": "test"}
+    for a, b in zip(jax.tree.leaves(ext), jax.tree.leaves(back)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    text = path.read_text().replace('"name": "hysteresis"', '"name": "hysterisis"')
+    (tmp_path / "bad.json").write_text(text)
+    with pytest.raises(ModelFileError, match=r"effects\[0\] names effect 'hysterisis'.*known: hysteresis"):
+        load_model(tmp_path / "bad.json")
+
+
+def test_unknown_effect_name_lists_the_library():
+    with pytest.raises(LpvjaxError, match=r"unknown effect 'hysterisis'.*Did you mean 'hysteresis'"):
+        effect_class("hysterisis")
+    with pytest.raises(LpvjaxError, match="repeat"):
+        ExtendedModel(S.true_model(PARAMS, TEMPS), (Hysteresis.starts(S.true_model(PARAMS, TEMPS))[0],) * 2)
