@@ -416,6 +416,46 @@ def _names(text: str) -> list[str]:
 # demo
 
 
+def _demo_diagnosis(out: Path, seed: int, stages: list) -> None:
+    """The discrepancy workflow on a twin campaign that hides LFP hysteresis."""
+    from . import plots
+    from .diagnose import find_effects
+    from .pipeline import fit_campaign
+    from .refine import refine
+    from .serialization import save_model
+    from .synthetic import Effects, make_campaign
+
+    t0 = time.perf_counter()
+    temps = (5.0, 45.0)
+    twin = make_campaign(temperatures=temps, validate_temperatures=temps, effects=Effects.only("hysteresis"),
+                         seed=seed, dt_s=2.0, noise_std=1e-4)
+    print("\n--- discrepancy workflow: a twin campaign whose cell has LFP hysteresis (M = 15 mV, M0 = 3 mV, "
+          "gamma = 40; 0.1 mV noise), which the plain LPV model lacks")
+    _say("fitting the plain LPV model to the twin campaign ...")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plain = refine(fit_campaign(twin, order=2).model, twin.select(role="fit"), twin.ocv, max_steps=30).model
+    stages.append(("twin campaign: plain LPV model (subspace + refine)", time.perf_counter() - t0))
+    t0 = time.perf_counter()
+    wf = find_effects(plain, [t for t in twin.tests if t.role in ("fit", "validate")], twin.ocv, max_rounds=1,
+                      progress=_say)
+    stages.append(("diagnosis of 7 candidate effects + repair", time.perf_counter() - t0))
+    d = wf.diagnoses[0]
+    print("where the residual lives (largest RMS):")
+    for line in d.localisation.hotspots(3):
+        print(f"  - {line}")
+    print(d.format().split("\n\n")[-1])
+    for r in wf.repairs:
+        print(r.format())
+        save_model(r.model, out / "model_repaired.json", {"kind": "repaired", "effects_added": [r.effect]})
+    figs = {"discrepancy_report": d.figure()}
+    if wf.repairs:
+        figs["residual_before_after"] = wf.repairs[0].figure()
+    paths = plots.save_all(figs, out / "figures")
+    print(f"figures: {', '.join(p.name for p in paths)}")
+
+
+
 def cmd_demo(args) -> int:
     from .campaign import load_campaign
     from .pipeline import RMS_TABLE_HEADER, fit_campaign, rms_table, validate_campaign
@@ -467,7 +507,9 @@ def cmd_demo(args) -> int:
     paths = plots.save_all(figures, out / "figures")
     stages.append(("figures", time.perf_counter() - t0))
     print(f"\n{len(paths)} figures in {out / 'figures'}/: {', '.join(p.name for p in paths)}")
-    print("\nnot yet in this version: discrepancy diagnosis and repair.")
+
+    if not args.no_diagnosis:
+        _demo_diagnosis(out, args.seed, stages)
     print("\nstage timings:")
     for name, sec in stages:
         print(f"  {name:<48s} {sec:6.2f} s")
@@ -514,8 +556,9 @@ def build_parser() -> argparse.ArgumentParser:
         "demo", "run the method end to end on the built-in synthetic campaign",
         "Generate the built-in synthetic A123-like campaign (known truth, 1 mV noise),\n"
         "identify every temperature, refine jointly, validate both models and print a\n"
-        "table in the layout of the paper's Table 1. The campaign, both models and the\n"
-        "figures go to the output folder.",
+        "table in the layout of the paper's Table 1; then run the discrepancy workflow on\n"
+        "a twin campaign whose cell hides LFP hysteresis (diagnose, name, repair). The\n"
+        "campaign, the models and the figures go to the output folder.",
         "lpvjax demo                          # writes ./lpvjax-demo/",
         "lpvjax demo -o /tmp/demo --order 2   # fix the order instead of choosing it",
     )
@@ -524,6 +567,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0, help="seed of the synthetic campaign (default 0)")
     d.add_argument("--order", type=int, default=None, help="fix the model order (default: from singular values)")
     d.add_argument("--max-steps", type=int, default=100, help="Levenberg-Marquardt step budget of the refinement")
+    d.add_argument("--no-diagnosis", action="store_true", help="skip the discrepancy workflow stage")
     d.set_defaults(func=cmd_demo)
 
     f = command(

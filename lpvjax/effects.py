@@ -253,6 +253,9 @@ class EntropicOCV(Effect):
         return (cls(jnp.zeros(_n_nodes(model))),)
 
     def check_data(self, tests):
+        if len({t.temperature_c for t in tests}) < 2:
+            return ("the entropic term needs fit tests at two or more temperatures (at one temperature it "
+                    "cannot be told from an error of the OCV table); add tests at other temperatures.")
         if all(abs(t.temperature_c - self.reference_c) < 1.0 for t in tests):
             return (f"the entropic term is zero at its reference temperature {self.reference_c:g} degC and every test "
                     "is there; add tests at other temperatures.")

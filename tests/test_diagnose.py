@@ -1,0 +1,166 @@
+"""The discrepancy workflow on synthetic campaigns with one hidden effect (known truth).
+
+Each campaign hides one effect of lpvjax.synthetic at its default (realistic) magnitude; the
+plain LPV model is what the toolkit produces without knowing it (subspace identification of the
+cell's order 2, then joint refinement).  The voltage noise is 0.1 mV (a good cycler): with 1 mV
+noise several effects sit within the noise and no repair could halve the RMS error.
+"""
+
+import functools
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+from lpvjax import synthetic as S
+from lpvjax.cli import main
+from lpvjax.diagnose import DiagnoseError, diagnose, find_effects, repair
+from lpvjax.effects import ExtendedModel
+from lpvjax.errors import LpvjaxError
+from lpvjax.pipeline import fit_campaign
+from lpvjax.refine import refine
+from lpvjax.serialization import load_model, save_model
+
+TEMPS = (5.0, 45.0)
+
+# synthetic effect -> the name the workflow must give it
+HIDDEN = {
+    "hysteresis": "hysteresis",
+    "entropic": "ocv_temperature",
+    "butler_volmer": "current_dependent_resistance",
+    "slow_branch": "missing_slow_branch",
+    "soc_time_constants": "soc_dependent_time_constants",
+    "self_heating": "self_heating",
+    "sensor_offset": "soc_drift",
+}
+
+
+@functools.lru_cache(maxsize=None)
+def _plain(*hidden: str):
+    """(campaign, plain refined model) for a campaign hiding ``hidden`` effects."""
+    c = S.make_campaign(temperatures=TEMPS, validate_temperatures=TEMPS, effects=S.Effects.only(*hidden),
+                        dt_s=2.0, noise_std=1e-4)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fit = fit_campaign(c, order=2, stabilise=True)  # (SoC drift makes the slowest mode an integrator)
+        model = refine(fit.model, c.select(role="fit"), c.ocv, max_steps=30).model
+    return c, model
+
+
+def _tests(c):
+    return [t for t in c.tests if t.role in ("fit", "validate")]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("hidden", list(HIDDEN))
+def test_names_the_hidden_effect_and_halves_the_validation_error(hidden):
+    c, model = _plain(hidden)
+    wf = find_effects(model, _tests(c), c.ocv, max_rounds=1)
+    assert [e["name"] for e in wf.effects] == [HIDDEN[hidden]], wf.format()
+    found = wf.effects[0]
+    assert found["rms_after_mv"] <= 0.5 * found["rms_before_mv"], wf.format()
+    assert isinstance(wf.model, ExtendedModel) and wf.model.effect_names == (HIDDEN[hidden],)
+    d = wf.diagnoses[0]
+    assert d.best == HIDDEN[hidden] and d.candidate(HIDDEN[hidden]).significant
+
+
+@pytest.mark.slow
+def test_null_campaign_gets_none():
+    c, model = _plain()
+    d = diagnose(model, _tests(c), c.ocv)
+    assert d.best == "none", d.format()
+    assert not any(x.significant for x in d.candidates)
+    assert d.held_rms_mv < 0.12  # the plain model is at the noise floor (0.1 mV)
+    wf = find_effects(model, _tests(c), c.ocv)
+    assert wf.effects == [] and wf.repairs == () and "no significant effect" in wf.stopped
+
+
+@pytest.mark.slow
+def test_two_hidden_effects_are_found_over_two_rounds():
+    c, model = _plain("hysteresis", "butler_volmer")
+    wf = find_effects(model, _tests(c), c.ocv, max_rounds=3)
+    names = [e["name"] for e in wf.effects]
+    assert sorted(names) == ["current_dependent_resistance", "hysteresis"], wf.format()
+    assert len(wf.diagnoses) == 3 and wf.diagnoses[-1].best == "none"  # the third round finds nothing more
+    first, last = wf.effects[0], wf.effects[-1]
+    assert last["rms_after_mv"] <= 0.5 * last["rms_before_mv"]
+    assert last["rms_after_mv"] <= 0.1 * first["rms_before_mv"]
+
+
+@pytest.mark.slow
+def test_repair_report_and_cli(tmp_path, capsys):
+    c, model = _plain("hysteresis")
+    r = repair(model, _tests(c), c.ocv, "hysteresis")
+    assert r.held_rms_after_mv < 0.5 * r.held_rms_before_mv
+    assert r.parameters["gamma"] == pytest.approx(40.0, rel=0.1)  # the truth: Hysteresis() defaults
+    assert "held-out tests" in r.format()
+    fig = r.figure()
+    assert fig.axes and "meas" in fig.axes[0].get_ylabel()
+    # the command line, on the campaign written to disk
+    folder = S.write_campaign(tmp_path / "camp", temperatures=TEMPS, validate_temperatures=TEMPS,
+                              effects=S.Effects.only("hysteresis"), dt_s=2.0, noise_std=1e-4)
+    save_model(model, tmp_path / "plain.json", {"cell": c.cell, "capacity_ah": c.capacity_ah})
+    rc = main(["diagnose", str(tmp_path / "plain.json"), str(folder), "--repair", "--rounds", "1",
+               "-o", str(tmp_path / "repaired.json"), "--json", "--figures", str(tmp_path / "figs")])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [e["name"] for e in out["effects"]] == ["hysteresis"]
+    assert out["effects"][0]["rms_after_mv"] < 0.5 * out["effects"][0]["rms_before_mv"]
+    repaired, meta = load_model(tmp_path / "repaired.json")
+    assert isinstance(repaired, ExtendedModel) and meta["effects_added"] == ["hysteresis"]
+    assert sorted(p.name for p in (tmp_path / "figs").iterdir()) == ["discrepancy_round1.png",
+                                                                     "residual_round1_hysteresis.png"]
+
+
+# --------------------------------------------------------------------------
+# bad input
+
+
+def test_model_and_campaign_that_do_not_match(tmp_path, capsys):
+    c, _ = _small()
+    model = S.true_model(S.a123_like_params((-5.0, 15.0)), (-5.0, 15.0))
+    with pytest.raises(LpvjaxError, match=r"outside the model.s range \[-5, 15\] degC"):
+        diagnose(model, _tests(c), c.ocv)
+    # another cell, named by the model file (lpvjax fit writes the cell and capacity)
+    folder = S.write_campaign(tmp_path / "camp", temperatures=(25.0,), validate_temperatures=(25.0,), dt_s=5.0)
+    save_model(model, tmp_path / "m.json", {"cell": "some other cell", "capacity_ah": 2.3})
+    assert main(["diagnose", str(tmp_path / "m.json"), str(folder)]) == 2
+    assert "was fitted to cell 'some other cell'" in capsys.readouterr().err
+    save_model(model, tmp_path / "m2.json", {"capacity_ah": 5.0})
+    assert main(["diagnose", str(tmp_path / "m2.json"), str(folder)]) == 2
+    assert "capacity 5 Ah" in capsys.readouterr().err
+    assert main(["diagnose", str(tmp_path / "m.json"), str(folder), "-o", "x.json"]) == 2
+    assert "add --repair" in capsys.readouterr().err
+
+
+@functools.lru_cache(maxsize=None)
+def _small():
+    """A tiny campaign (two short tests at 25 degC) and its true model: for the error paths."""
+    p = S.a123_like_params((25.0,))
+    c = S.make_campaign(temperatures=(25.0,), validate_temperatures=(25.0,), params=p, dt_s=5.0, noise_std=1e-4)
+    return c, S.true_model(p, (25.0,))
+
+
+def test_unknown_effect_and_unidentifiable_effect():
+    c, model = _small()
+    with pytest.raises(LpvjaxError, match=r"unknown effect 'hysterisis'.*Did you mean 'hysteresis'"):
+        diagnose(model, _tests(c), c.ocv, candidates=["hysterisis"])
+    with pytest.raises(LpvjaxError, match=r"unknown effect"):
+        repair(model, _tests(c), c.ocv, "friction")
+    # named explicitly, an effect these tests cannot identify is an error that says what to add
+    with pytest.raises(DiagnoseError, match=r"ocv_temperature.*two or more temperatures.*add tests at other temperatures"):
+        diagnose(model, _tests(c), c.ocv, candidates=["ocv_temperature"])
+
+
+def test_too_little_data_to_score():
+    c, model = _small()
+    short = [t for t in _tests(c) if t.role == "fit"][0]
+    from lpvjax.data import make_test
+
+    tiny = make_test(short.time_s[:60], short.current_a[:60], short.voltage_v[:60], temperature_c=25.0,
+                     initial_soc=short.initial_soc, capacity_ah=short.capacity_ah, role="fit", source="tiny.csv")
+    with pytest.raises(DiagnoseError, match=r"hold 60 samples.*needs at least \d+.*Add fit tests"):
+        diagnose(model, [tiny], c.ocv, candidates=["hysteresis"])
+    with pytest.raises(DiagnoseError, match="no fit tests"):
+        diagnose(model, [t for t in _tests(c) if t.role == "validate"], c.ocv)
