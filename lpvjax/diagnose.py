@@ -704,11 +704,14 @@ def find_effects(
     min_improvement: float = 0.05,
     max_steps: int = 60,
     progress=None,
+    first: Diagnosis | None = None,
 ) -> Workflow:
     """Diagnose -> name -> add -> refit, repeated until nothing significant is left (or ``max_rounds``).
 
     A repair is kept only if it lowers the held-out RMS error (the fit RMS without held-out
     tests); otherwise the loop stops and says so.  ``progress`` gets one line per step.
+    ``first`` is a :func:`diagnose` of ``model`` on these tests already made: the first round
+    uses it (and its confirming refit) instead of diagnosing again.
     """
     say = progress or (lambda msg: None)
     diagnoses, repairs = [], []
@@ -719,9 +722,12 @@ def find_effects(
         if not names:
             stopped = "every candidate effect is in the model"
             break
-        say(f"round {k + 1}: scoring {len(names)} candidate effects ...")
-        d = diagnose(model, tests, ocv, candidates=names if candidates is not None else None,
-                     bic_margin=bic_margin, min_improvement=min_improvement)
+        if k == 0 and first is not None:
+            d = first
+        else:
+            say(f"round {k + 1}: scoring {len(names)} candidate effects ...")
+            d = diagnose(model, tests, ocv, candidates=names if candidates is not None else None,
+                         bic_margin=bic_margin, min_improvement=min_improvement)
         diagnoses.append(d)
         if d.best == "none":
             stopped = "no significant effect left"
