@@ -416,8 +416,11 @@ def _names(text: str) -> list[str]:
 # demo
 
 
-def _demo_diagnosis(out: Path, seed: int, stages: list) -> None:
-    """The discrepancy workflow on a twin campaign that hides LFP hysteresis."""
+def _demo_diagnosis(out: Path, seed: int) -> tuple[list[str], list[tuple[str, float]]]:
+    """The discrepancy workflow on a twin campaign that hides LFP hysteresis.
+
+    Returns the report lines and the stage timings (it runs in a thread beside the main demo,
+    so it prints nothing itself)."""
     from . import plots
     from .diagnose import find_effects
     from .pipeline import fit_campaign
@@ -425,35 +428,31 @@ def _demo_diagnosis(out: Path, seed: int, stages: list) -> None:
     from .serialization import save_model
     from .synthetic import Effects, make_campaign
 
+    lines, stages = [], []
     t0 = time.perf_counter()
-    temps = (5.0, 45.0)
+    temps = (25.0,)
     twin = make_campaign(temperatures=temps, validate_temperatures=temps, effects=Effects.only("hysteresis"),
                          seed=seed, dt_s=2.0, noise_std=1e-4)
-    print("\n--- discrepancy workflow: a twin campaign whose cell has LFP hysteresis (M = 15 mV, M0 = 3 mV, "
-          "gamma = 40; 0.1 mV noise), which the plain LPV model lacks")
-    _say("fitting the plain LPV model to the twin campaign ...")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        plain = refine(fit_campaign(twin, order=2).model, twin.select(role="fit"), twin.ocv, max_steps=30).model
+    lines.append("--- discrepancy workflow: a twin campaign (25 degC, 0.1 mV noise) whose cell has LFP "
+                 "hysteresis (M = 15 mV, M0 = 3 mV, gamma = 40), which the plain LPV model lacks")
+    plain = refine(fit_campaign(twin, order=2).model, twin.select(role="fit"), twin.ocv, max_steps=30).model
     stages.append(("twin campaign: plain LPV model (subspace + refine)", time.perf_counter() - t0))
     t0 = time.perf_counter()
-    wf = find_effects(plain, [t for t in twin.tests if t.role in ("fit", "validate")], twin.ocv, max_rounds=1,
-                      progress=_say)
-    stages.append(("diagnosis of 7 candidate effects + repair", time.perf_counter() - t0))
+    wf = find_effects(plain, [t for t in twin.tests if t.role in ("fit", "validate")], twin.ocv, max_rounds=1)
+    stages.append(("twin campaign: diagnosis (7 candidates) + repair", time.perf_counter() - t0))
     d = wf.diagnoses[0]
-    print("where the residual lives (largest RMS):")
-    for line in d.localisation.hotspots(3):
-        print(f"  - {line}")
-    print(d.format().split("\n\n")[-1])
+    lines.append("where the residual lives (largest RMS):")
+    lines += [f"  - {line}" for line in d.localisation.hotspots(3)]
+    lines.append(d.format().split("\n\n")[-1])
     for r in wf.repairs:
-        print(r.format())
+        lines.append(r.format())
         save_model(r.model, out / "model_repaired.json", {"kind": "repaired", "effects_added": [r.effect]})
     figs = {"discrepancy_report": d.figure()}
     if wf.repairs:
         figs["residual_before_after"] = wf.repairs[0].figure()
     paths = plots.save_all(figs, out / "figures")
-    print(f"figures: {', '.join(p.name for p in paths)}")
-
+    lines.append(f"figures: {', '.join(p.name for p in paths)}")
+    return lines, stages
 
 
 def cmd_demo(args) -> int:
@@ -464,7 +463,19 @@ def cmd_demo(args) -> int:
 
     out = Path(args.output)
     stages: list[tuple[str, float]] = []
-    t0 = time.perf_counter()
+    t_start = t0 = time.perf_counter()
+    twin: dict = {}
+    if not args.no_diagnosis:  # the discrepancy stage runs on the second core, beside the main stages
+        import threading
+
+        def run_twin():
+            try:
+                twin["result"] = _demo_diagnosis(out, args.seed)
+            except Exception as e:  # noqa: BLE001 - reported after the main stages
+                twin["error"] = e
+
+        worker = threading.Thread(target=run_twin, daemon=True)
+        worker.start()
     folder = write_campaign(out / "campaign", seed=args.seed)
     campaign = load_campaign(folder)
     stages.append(("generate + load synthetic A123-like campaign", time.perf_counter() - t0))
@@ -508,12 +519,21 @@ def cmd_demo(args) -> int:
     stages.append(("figures", time.perf_counter() - t0))
     print(f"\n{len(paths)} figures in {out / 'figures'}/: {', '.join(p.name for p in paths)}")
 
+    side: list[tuple[str, float]] = []
     if not args.no_diagnosis:
-        _demo_diagnosis(out, args.seed, stages)
+        t0 = time.perf_counter()
+        worker.join()
+        stages.append(("waiting for the discrepancy stage", time.perf_counter() - t0))
+        if "error" in twin:
+            raise twin["error"]
+        lines, side = twin["result"]
+        print("\n" + "\n".join(lines))
     print("\nstage timings:")
     for name, sec in stages:
-        print(f"  {name:<48s} {sec:6.2f} s")
-    print(f"  {'total':<48s} {sum(s for _, s in stages):6.2f} s")
+        print(f"  {name:<52s} {sec:6.2f} s")
+    for name, sec in side:
+        print(f"  {name:<52s} {sec:6.2f} s  (in parallel, second core)")
+    print(f"  {'total (wall clock)':<52s} {time.perf_counter() - t_start:6.2f} s")
     print(f"outputs in {out}/")
     return EXIT_OK
 

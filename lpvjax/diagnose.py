@@ -400,13 +400,13 @@ class Diagnosis(eqx.Module):
     def format(self) -> str:
         """The report as text: localisation tables, then the candidates."""
         lines = [self.localisation.format(), "",
-                 f"candidate effects (fitted alone to the residual of {len(self.fit_sources)} fit tests, judged "
-                 f"on {len(self.held_sources)} held-out tests):"]
+                 (f"candidate effects (fitted to the residual of the fit tests ({len(self.fit_sources)}), judged on "
+                  f"the held-out tests ({len(self.held_sources)})):")]
         head = ["effect", "score", "refit", "BIC gain", "k", "fit RMS/mV", "held-out RMS/mV", "significant"]
         rows = []
         for c in self.candidates:
             if c.skipped:
-                rows.append([c.name, "-", "-", "-", str(c.n_parameters), "-", "-", f"skipped: {c.skipped}"])
+                rows.append([c.name, "-", "-", "-", str(c.n_parameters), "-", "-", "skipped (below)"])
                 continue
             rows.append([c.name, f"{c.score:+.3f}", "-" if not np.isfinite(c.refit_score) else f"{c.refit_score:+.3f}",
                          f"{c.bic_gain:.1f}", str(c.n_parameters),
@@ -417,6 +417,7 @@ class Diagnosis(eqx.Module):
         widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
         for r in [head, ["-" * w for w in widths], *rows]:
             lines.append("  ".join(x.ljust(w) for x, w in zip(r, widths)))
+        lines += [f"skipped {c.name}: {c.skipped}" for c in self.candidates if c.skipped]
         lines.append("score: linearised refit (variable projection); refit: full joint refit of the contenders")
         lines.append(f"named: {self.best}")
         return "\n".join(lines)

@@ -10,7 +10,6 @@ import functools
 import json
 import warnings
 
-import numpy as np
 import pytest
 
 from lpvjax import synthetic as S
@@ -36,7 +35,7 @@ HIDDEN = {
 }
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _plain(*hidden: str):
     """(campaign, plain refined model) for a campaign hiding ``hidden`` effects."""
     c = S.make_campaign(temperatures=TEMPS, validate_temperatures=TEMPS, effects=S.Effects.only(*hidden),
@@ -134,7 +133,7 @@ def test_model_and_campaign_that_do_not_match(tmp_path, capsys):
     assert "add --repair" in capsys.readouterr().err
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _small():
     """A tiny campaign (two short tests at 25 degC) and its true model: for the error paths."""
     p = S.a123_like_params((25.0,))
@@ -155,7 +154,7 @@ def test_unknown_effect_and_unidentifiable_effect():
 
 def test_too_little_data_to_score():
     c, model = _small()
-    short = [t for t in _tests(c) if t.role == "fit"][0]
+    short = next(t for t in _tests(c) if t.role == "fit")
     from lpvjax.data import make_test
 
     tiny = make_test(short.time_s[:60], short.current_a[:60], short.voltage_v[:60], temperature_c=25.0,
