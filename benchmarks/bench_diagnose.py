@@ -20,9 +20,12 @@ import time
 import warnings
 from pathlib import Path
 
+import numpy as np
+
 import lpvjax
 from lpvjax import synthetic as S
 from lpvjax.diagnose import find_effects
+from lpvjax.pipeline import rms_errors
 
 HIDDEN = {
     "(none)": (),
@@ -82,7 +85,9 @@ def plett(args) -> None:
     temps = [float(x) for x in args.plett_temperatures.split(",")] if args.plett_temperatures else campaign.temperatures
     rows = []
     for temp in temps:
-        tests = campaign.select(role="fit", temperature_c=temp)
+        # the samples below 5 % SoC (the last minutes to the cut-off voltage, hundreds of mV off any
+        # linear model) would dominate every fit: trim there, as Plett's comparison (5-95 %) does
+        tests = [_trim(t, 0.05) for t in campaign.select(role="fit", temperature_c=temp)]
         sub = dataclasses.replace(campaign, tests=tuple(tests))
         t0 = time.perf_counter()
         with warnings.catch_warnings():
@@ -90,13 +95,25 @@ def plett(args) -> None:
             fit = lpvjax.fit_campaign(sub, order=1)
             plain = lpvjax.refine(fit.model, tests, campaign.ocv, max_steps=args.max_steps).model
         wf = find_effects(plain, tests, campaign.ocv, max_rounds=args.rounds, max_steps=args.max_steps)
-        d0 = wf.diagnoses[0]
         names = " -> ".join(e["name"] for e in wf.effects) or "none"
-        rms = " -> ".join([f"{d0.fit_rms_mv:.2f}"] + [f"{e['fit_rms_after_mv']:.2f}" for e in wf.effects])
+        full = campaign.select(role="fit", temperature_c=temp)
+        r595 = [np.mean([rms_errors(m, t, campaign.ocv, extrapolate=True).rms_mv_soc_5_95 for t in full])
+                for m in (plain, *[r.model for r in wf.repairs])]
+        rms = " -> ".join(f"{x:.1f}" for x in r595)
         rows.append([f"{temp:g}", names, rms, "; ".join(_fmt(e["parameters"]) for e in wf.effects),
                      f"{time.perf_counter() - t0:.0f}"])
         print(f"  {temp:g} degC: {names} ({rms} mV) [{wf.stopped}]", flush=True)
-    _table(rows, ["T / degC", "named (in order)", "fit RMS / mV", "fitted parameters", "time / s"], args.markdown)
+    _table(rows, ["T / degC", "named (in order)", "RMS 5-95 % SoC / mV", "fitted parameters", "time / s"],
+           args.markdown)
+
+
+def _trim(test, soc_min: float):
+    """The test up to the first sample whose SoC is below ``soc_min``."""
+    z = lpvjax.soc(test)
+    n = int(np.argmax(z < soc_min)) if np.any(z < soc_min) else z.size
+    return lpvjax.make_test(test.time_s[:n], test.current_a[:n], test.voltage_v[:n], temperature_c=test.temperature_c,
+                            initial_soc=test.initial_soc, capacity_ah=test.capacity_ah,
+                            coulombic_efficiency=test.coulombic_efficiency, role=test.role, source=test.source)
 
 
 def _table(rows, head, markdown: bool) -> None:

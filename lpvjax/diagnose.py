@@ -209,16 +209,20 @@ class _Linearisation:
         keep = sv > 1e-9 * sv[0] if sv.size else sv > 0
         self.u, self.vt, self.sv = jnp.asarray(u[:, keep]), jnp.asarray(vt[keep]), jnp.asarray(sv[keep])
 
-    def fit_effect(self, start: Effect, max_steps: int):
-        """``(effect, resistance step, predicted cost)``: the effect fitted to the projected residual."""
+    def fit_effect(self, start: Effect, max_steps: int, project: bool = True):
+        """``(effect, resistance step, predicted cost)``: the effect fitted to the projected residual
+        (to the raw residual, with a zero step, when not ``project``)."""
         params = eqx.tree_at(lambda p: p.effects, self.params, self.params.effects + (start,))
         free, prob = make_problem(params, self.batch, self.ocv, fit_base=False,
                                   free_effects=[False] * len(self.effects) + [True])
         x, unravel = ravel_pytree(free)
         with single_thread_lapack():
-            x, cost = _small_lm(lambda v: _projected_normal(v, unravel, prob, self.u), np.asarray(x), max_steps)
+            u = self.u if project else jnp.zeros_like(self.u)  # same shapes: no new compile
+            x, cost = _small_lm(lambda v: _projected_normal(v, unravel, prob, u), np.asarray(x), max_steps)
         sol = unravel(jnp.asarray(x))
         fitted = eqx.combine(sol, prob.frozen)
+        if not project:
+            return fitted.effects[-1], jnp.zeros(self.flat.shape), cost
         w = _problem_residuals(sol, prob)
         step = -(self.vt.T @ ((self.u.T @ w) / self.sv))
         return fitted.effects[-1], step, cost
@@ -313,9 +317,9 @@ def score_candidate(
     """Score effect ``name`` for ``model``: a linearised joint refit on ``fit``, judged on ``held``.
 
     The effect is fitted from each of its starts to the residual that the model's own
-    parameters cannot absorb (:class:`_Linearisation`); with the best start, the base takes
-    the matching Gauss-Newton step (the full step, half of it or none: whichever fits the fit
-    tests best when simulated).  Every RMS reported is from simulating that model.  With
+    parameters cannot absorb (:class:`_Linearisation`) and the base takes the matching
+    Gauss-Newton step (or half of it); it is also fitted alone to the raw residual; whichever
+    of the three fits the fit tests best when simulated gives the score.  Every RMS reported is from simulating that model.  With
     ``strict`` an effect these tests cannot identify is an error, otherwise it comes back
     ``skipped`` with the reason."""
     cls = effect_class(name)
@@ -334,10 +338,12 @@ def score_candidate(
     linear = _Linearisation(model, fit, ocv) if linear is None else linear
     base_fit = residuals_v(model, fit, ocv) if base_fit is None else base_fit
     base_held = residuals_v(model, held, ocv) if base_held is None else base_held
-    fitted, step, _ = min((linear.fit_effect(st, max_steps) for st in cls.starts(base)), key=lambda r: r[2])
+    starts = cls.starts(base)
+    fitted, step, _ = min((linear.fit_effect(st, max_steps) for st in starts), key=lambda r: r[2])
+    alone, _, _ = min((linear.fit_effect(st, max_steps, project=False) for st in starts), key=lambda r: r[2])
     trials = []
-    for fraction in (1.0, 0.5, 0.0):
-        cand = linear.model_with(fitted, step, fraction)
+    for effect, fraction in ((fitted, 1.0), (fitted, 0.5), (alone, 0.0)):  # with the base step, or alone
+        cand = linear.model_with(effect, step, fraction)
         res = residuals_v(cand, fit, ocv)
         if np.isfinite(sse := _sse(res)):
             trials.append((sse, fraction, cand, res))
