@@ -93,6 +93,17 @@ def _import_pybamm(what: str):
 # the model
 
 
+def _plain_only(model, what: str) -> None:
+    """An extended model's effects have no Thevenin counterpart: refuse rather than drop them."""
+    from .effects import ExtendedModel
+
+    if isinstance(model, ExtendedModel):
+        raise LpvjaxError(
+            f"{what}: the model has effects {list(model.effect_names)}, which PyBaMM's Thevenin model cannot "
+            "represent; export its base model explicitly (model.base) and know that the effects are left out."
+        )
+
+
 def pybamm_model(model: LPVModel, *, name: str = "lpvjax Thevenin model"):
     """PyBaMM Thevenin model with ``model.order`` RC elements, ready for :func:`to_pybamm`'s parameters.
 
@@ -103,6 +114,7 @@ def pybamm_model(model: LPVModel, *, name: str = "lpvjax Thevenin model"):
     (lpvjax's coulomb counting).  Raises :class:`~lpvjax.errors.LpvjaxError`
     if PyBaMM is missing.
     """
+    _plain_only(model, "pybamm_model")
     pybamm = _import_pybamm("pybamm_model")
     n = int(model.order)
     if n < 1:
@@ -274,6 +286,7 @@ def to_pybamm(
     range (the last two are allowed with ``extrapolate=True``), or a branch
     resistance is not positive.
     """
+    _plain_only(model, "to_pybamm")
     pybamm = _import_pybamm("to_pybamm")
     q = _check_number("capacity_ah", capacity_ah, lambda x: x > 0, "a positive capacity in Ah")
     z0 = _check_number("initial_soc", initial_soc, lambda x: 0.0 <= x <= 1.0, "a fraction in [0, 1]")

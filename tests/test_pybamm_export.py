@@ -156,3 +156,13 @@ def test_bad_inputs_name_the_parameter(model, ocv):
         to_pybamm(negative, ocv, **kw)
     with pytest.raises(LpvjaxError, match="uniform sampling"):
         pybamm_current([0.0, 1.0, 3.0], [1.0, 1.0, 1.0])
+
+
+def test_extended_model_is_refused_not_silently_reduced():
+    from lpvjax import synthetic as S
+    from lpvjax.effects import ExtendedModel, Hysteresis
+
+    base = S.true_model(S.a123_like_params((25.0,)), (25.0,))
+    ext = ExtendedModel(base, (Hysteresis.starts(base)[0],))
+    with pytest.raises(LpvjaxError, match=r"effects \['hysteresis'\].*model\.base"):
+        to_pybamm(ext, S.a123_like_params((25.0,)).ocv, capacity_ah=2.3, initial_soc=0.9, ambient_temperature_c=25.0)
