@@ -16,7 +16,7 @@ Scoring and significance.  Every candidate is first scored cheaply by a
 linearised joint refit (variable projection, :class:`_Linearisation`); the
 best few with a positive score and a positive information criterion are then
 *confirmed* by a full joint refit (:func:`repair`).  An effect is named only
-if, after its refit, both hold:
+if, after its refit, all hold:
 
 1. an information criterion on the fit tests:
    ``N_eff ln(SSE_before / SSE_after) - k ln(N_eff) > bic_margin``, where
@@ -27,6 +27,10 @@ if, after its refit, both hold:
    every sample would make any effect "significant");
 2. the held-out RMS error falls by at least ``min_improvement`` (default 5 %)
    — on the fit tests when a campaign has no validate tests.
+
+3. the refitted model without the effect does worse by at least
+   ``min_improvement`` (ablation): the gain is the effect's, not that of the
+   extra refit steps the rest of the model got.
 
 Of those, the one with the lowest held-out RMS error is named; when none
 passes, the answer is ``"none"``.
@@ -151,6 +155,9 @@ class Candidate(eqx.Module):
         refit_score, refit_bic_gain: for the contenders that :func:`diagnose` confirmed by a
             full joint refit, the relative fall of the held-out RMS and the information
             criterion after it (NaN otherwise); ``significant`` then refers to them.
+        ablation_gain: how much worse the refitted model is without the effect (relative
+            held-out RMS): the part of the gain the effect itself carries, not the refit of the
+            rest.
     """
 
     name: str = eqx.field(static=True)
@@ -169,10 +176,11 @@ class Candidate(eqx.Module):
     model: object = None
     refit_score: float = float("nan")
     refit_bic_gain: float = float("nan")
+    ablation_gain: float = float("nan")
 
     def to_dict(self) -> dict:
         out = {k: getattr(self, k) for k in ("name", "score", "refit_score", "significant", "bic_gain",
-                                              "refit_bic_gain", "n_parameters",
+                                              "refit_bic_gain", "ablation_gain", "n_parameters",
                                               "fit_rms_before_mv", "fit_rms_after_mv", "held_rms_before_mv",
                                               "held_rms_after_mv", "skipped")}
         out["parameters"] = self.parameters
@@ -518,14 +526,21 @@ def diagnose(
     repairs = []
     scored = [dataclasses.replace(c, significant=False) for c in scored]
     for c in contenders:
-        r = repair(model, tests, ocv, c.name, candidate=c, max_steps=refit_steps)
+        r = repair(model, tests, ocv, c.name, candidate=c, max_steps=refit_steps, extra_rounds=0)
         repairs.append(r)
         gain = 1.0 - r.rms_after_mv / r.rms_before_mv
         sse1 = _sse(r.residual_after_v[: len(fit)])
         bic = n_eff * float(np.log(sse0 / max(sse1, 1e-300))) - c.n_parameters * float(np.log(n_eff))
+        # ablation: the refitted model without the new effect; if it does as well, the gain came from
+        # refitting the rest (more steps), not from the effect
+        without = ExtendedModel(r.model.base, tuple(e for e in r.model.effects if e.name != c.name))
+        ablated = _rms_mv(residuals_v(without, held if held else fit, ocv))
+        own = 1.0 - r.rms_after_mv / ablated
         k = [x.name for x in scored].index(c.name)
         scored[k] = dataclasses.replace(scored[k], refit_score=float(gain), refit_bic_gain=float(bic),
-                                        significant=bool(gain >= min_improvement and bic > bic_margin))
+                                        ablation_gain=float(own),
+                                        significant=bool(gain >= min_improvement and bic > bic_margin
+                                                         and own >= min_improvement))
     confirmed = sorted((c for c in scored if c.significant), key=lambda c: -c.refit_score)
     best = confirmed[0].name if confirmed else "none"
     repairs.sort(key=lambda r: r.rms_after_mv)
@@ -611,13 +626,17 @@ def repair(
     max_steps: int = 60,
     smooth_soc: float = 1e-3,
     smooth_temperature: float = 1e-3,
+    extra_rounds: int = 2,
 ) -> Repair:
     """Add ``effect`` to ``model``, refit the base model and every effect jointly, report the gap.
 
     ``effect`` is a library name (the refit starts from its scored candidate: from
     ``candidate``, from ``diagnosis``, or scored here) or an :class:`~lpvjax.effects.Effect`.
-    When ``diagnosis`` already confirmed the effect by a refit, that refit is returned.  The
-    refit uses the fit tests; the gap is reported on the fit and held-out tests.
+    When ``diagnosis`` already confirmed the effect by a refit, that refit is returned (or
+    continued, if it stopped at its step limit).  A refit that stops at ``max_steps`` is
+    continued up to ``extra_rounds`` more times: a model left unconverged would let the next
+    round credit any flexible effect with what is only more refitting.  The refit uses the fit
+    tests; the gap is reported on the fit and held-out tests.
     """
     tests = list(tests)
     fit, held = split_tests(tests)
@@ -646,6 +665,11 @@ def repair(
         raise DiagnoseError(f"the model already has the effect {start.name!r}; repair the model without it.")
     r = refine(extended, fit, ocv, max_steps=max_steps, smooth_soc=smooth_soc, smooth_temperature=smooth_temperature,
                interpolation=None)
+    for _ in range(max(int(extra_rounds), 0)):  # an unconverged refit would leave work for a crutch effect
+        if not r.status.startswith("max-steps"):
+            break
+        r = refine(r.model, fit, ocv, max_steps=max_steps, smooth_soc=smooth_soc,
+                   smooth_temperature=smooth_temperature, interpolation=None)
     repaired = r.model if isinstance(r.model, ExtendedModel) else extended
     before = residuals_v(model, fit + held, ocv)
     after = residuals_v(repaired, fit + held, ocv)
