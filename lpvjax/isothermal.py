@@ -279,17 +279,22 @@ def identify_isothermal(
     if order is None:
         # singular values first, order on the host; an order whose A comes out too unstable to
         # fit B and D is lowered (reported in the notes), as the paper also met
-        sv = subspace.identify(us, ys, order=1, **kw).singular_values
-        order = subspace.choose_order(sv, rule=order_rule, max_order=max_order)
-        while True:
-            try:
-                res = subspace.identify(us, ys, order=order, **kw)
-                break
-            except subspace.UnstableModelError as e:
-                if order == 1:
-                    raise
-                warnings.warn(f"{temps[0]:g} degC: order {order}: {e}; trying order {order - 1}", stacklevel=2)
-                order -= 1
+        try:  # one pass: the order is chosen from the singular values inside the same call
+            res = subspace.identify(us, ys, order=None, order_rule=order_rule, max_order=max_order, **kw)
+        except subspace.UnstableModelError:
+            res = None
+        if res is None:
+            sv = subspace.identify(us, ys, order=1, **kw).singular_values
+            order = subspace.choose_order(sv, rule=order_rule, max_order=max_order)
+            while True:
+                try:
+                    res = subspace.identify(us, ys, order=order, **kw)
+                    break
+                except subspace.UnstableModelError as e:
+                    if order == 1:
+                        raise
+                    warnings.warn(f"{temps[0]:g} degC: order {order}: {e}; trying order {order - 1}", stacklevel=2)
+                    order -= 1
     else:
         res = subspace.identify(us, ys, order=order, max_order=max_order, **kw)
     with warnings.catch_warnings(record=True) as caught:
