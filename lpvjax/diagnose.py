@@ -56,7 +56,7 @@ from .ocv import OCVTable
 from .refine import (
     RefineParams,
     _problem_residuals,
-    batch_response,
+    batch_response_jit,
     make_batch,
     make_problem,
     refine,
@@ -95,15 +95,12 @@ def split_tests(tests: Sequence[Test]) -> tuple[list[Test], list[Test]]:
     return fit, held
 
 
-_response_jit = eqx.filter_jit(batch_response)
-
-
 def residuals_v(model, tests: Sequence[Test], ocv: OCVTable) -> list[np.ndarray]:
     """Measured minus simulated voltage (V) of every test, from rest, at its soak temperature."""
     if not tests:
         return []
     batch = make_batch(tests, ocv, None, False, model, pad_multiple=PAD_MULTIPLE)
-    y = np.asarray(_response_jit(to_params(model, len(tests)), batch, ocv))
+    y = np.asarray(batch_response_jit(to_params(model, len(tests)), batch, ocv))
     meas = np.asarray(batch.y)
     return [meas[e, : t.n_samples] - y[e, : t.n_samples] for e, t in enumerate(tests)]
 

@@ -264,6 +264,10 @@ def batch_response(params: RefineParams, batch: Batch, ocv: OCVTable) -> Float[A
     return jax.vmap(response, in_axes=(0, 0, None, None))(theta, signals(batch), tuple(params.effects), ocv)
 
 
+#: :func:`batch_response` compiled once, for every caller (simulation of extended models, diagnosis).
+batch_response_jit = eqx.filter_jit(batch_response)
+
+
 def residuals(
     params: RefineParams,
     batch: Batch,

@@ -154,7 +154,7 @@ def simulate(
 
 
 def _simulate_extended(model, test, ocv, x0, use_measured_temperature: bool, extrapolate: bool) -> Simulation:
-    from .refine import _X0_SCALE, make_batch, to_params
+    from .refine import _X0_SCALE, batch_response_jit, make_batch, to_params
 
     if use_measured_temperature:
         raise LpvjaxError(
@@ -166,17 +166,9 @@ def _simulate_extended(model, test, ocv, x0, use_measured_temperature: bool, ext
     if x0 is not None:
         params = eqx.tree_at(lambda p: p.x0, params, jnp.asarray(x0, jnp.float64)[None, :] / _X0_SCALE)
     batch = make_batch([test], ocv, None, extrapolate, model, pad_multiple=PAD_MULTIPLE)
-    y = _batch_response_jit(params, batch, ocv)[0, : test.n_samples]
+    y = batch_response_jit(params, batch, ocv)[0, : test.n_samples]
     z = soc(test)
     temp = np.full_like(z, test.temperature_c)
     v = ocv(z, temp, extrapolate=extrapolate) + y
     return Simulation(test.time_s, v, y, jnp.zeros((z.shape[0], 0)), z, temp)
 
-
-def _batch_response(params, batch, ocv):
-    from .refine import batch_response
-
-    return batch_response(params, batch, ocv)
-
-
-_batch_response_jit = eqx.filter_jit(_batch_response)
