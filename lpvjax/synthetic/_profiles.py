@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import LpvjaxError
+from ..errors import LpvjaxError
 
 # --------------------------------------------------------------------------
 # linear recurrence x_{k+1} = a_k x_k + b_k, vectorised (Hillis-Steele scan)
@@ -299,3 +299,49 @@ def drive_cycle_profile(
     n0, n1 = int(round(initial_rest_s / dt_s)), int(round(final_rest_s / dt_s))
     i = np.concatenate([np.zeros(n0), current, np.zeros(n1)])
     return dt_s * np.arange(i.size, dtype=np.float64), i
+
+
+def hppc_profile(
+    capacity_ah: float = 2.3,
+    *,
+    seed: int = 0,
+    start_soc: float = 0.9,
+    end_soc: float = 0.1,
+    zone: float = 0.1,
+    discharge_c_rate: float = 1.0,
+    charge_c_rate: float = 0.75,
+    pulse_s: float = 10.0,
+    pulse_rest_s: float = 40.0,
+    transfer_c_rate: float = 1.0,
+    zone_rest_s: float = 1800.0,
+    initial_rest_s: float = 300.0,
+    dt_s: float = 1.0,
+    coulombic_efficiency: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Hybrid pulse power characterisation (HPPC): a pulse pair at every SoC step.
+
+    At ``start_soc`` and after each ``zone`` of constant-current discharge
+    (at ``transfer_c_rate``) followed by ``zone_rest_s`` of rest, a
+    ``pulse_s`` discharge pulse at ``discharge_c_rate`` C, ``pulse_rest_s``
+    of rest and a ``pulse_s`` charge pulse at ``charge_c_rate`` C, then rest.
+    ``seed`` jitters the pulse amplitudes by up to +-10 % (so two campaigns
+    differ); the last pulse pair is at ``end_soc``.
+
+    Returns ``(time_s, current_a)`` in s and A (positive on discharge).
+    """
+    name = "hppc_profile"
+    _check_common(name, capacity_ah, dt_s, coulombic_efficiency)
+    n_zones = _check_socs(name, start_soc, end_soc, zone)
+    rng = np.random.default_rng(seed)
+    b = _Builder(capacity_ah, coulombic_efficiency, dt_s, start_soc)
+    b.rest(initial_rest_s)
+    n_pulse = max(1, int(round(pulse_s / dt_s)))
+    for j in range(n_zones + 1):
+        b.hold(capacity_ah * discharge_c_rate * rng.uniform(0.9, 1.1), n_pulse)
+        b.rest(pulse_rest_s)
+        b.hold(-capacity_ah * charge_c_rate * rng.uniform(0.9, 1.1), n_pulse)
+        b.rest(pulse_rest_s)
+        if j < n_zones:
+            b.move_to(start_soc - (j + 1) * zone, transfer_c_rate)
+            b.rest(zone_rest_s)
+    return b.finish()

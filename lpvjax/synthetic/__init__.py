@@ -67,14 +67,15 @@ from jaxtyping import Float
 
 from ._profiles import (
     drive_cycle_profile,
+    hppc_profile,
     linear_recurrence,
     pulse_profile,
     step_profile,
 )
-from .campaign import Campaign, save_campaign
-from .data import Test, make_test
-from .errors import DataError, LpvjaxError
-from .ocv import OCVTable, make_ocv_table
+from ..campaign import Campaign, save_campaign
+from ..data import Test, make_test
+from ..errors import DataError, LpvjaxError
+from ..ocv import OCVTable, make_ocv_table
 
 __all__ = [
     "ButlerVolmer",
@@ -92,6 +93,7 @@ __all__ = [
     "a123_like_ocv",
     "a123_like_params",
     "drive_cycle_profile",
+    "hppc_profile",
     "make_campaign",
     "make_cell_params",
     "make_ocv_tests",
@@ -105,9 +107,9 @@ __all__ = [
     "write_campaign",
 ]
 
-from ._constants import FARADAY as FARADAY
-from ._constants import KELVIN as KELVIN
-from ._constants import R_GAS as R_GAS
+from .._constants import FARADAY as FARADAY
+from .._constants import KELVIN as KELVIN
+from .._constants import R_GAS as R_GAS
 
 #: Index of the discharge / charge rows of the direction-dependent tables.
 DISCHARGE, CHARGE = 0, 1
@@ -1156,8 +1158,8 @@ def true_model(
     """
     import jax.numpy as jnp
 
-    from . import effects as fx
-    from .model import LPVModel, nodes_to_coef
+    from .. import effects as fx
+    from ..model import LPVModel, nodes_to_coef
 
     params = a123_like_params(temperatures) if params is None else params
     effects = Effects() if effects is None else effects
