@@ -28,6 +28,10 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .errors import ExcitationError
 
+#: A channel is unexcited when its own block-Hankel Gram has fewer than this many
+#: independent lags (or ``block_rows``, if smaller): it is constant over the horizon.
+MIN_CHANNEL_LAGS = 8
+
 
 def spline_basis(z: ArrayLike, knots: ArrayLike) -> Float[Array, "... s"]:
     """Linear-spline basis ``L_rho(z) = max(z - rho, 0)``, one column per knot."""
@@ -79,6 +83,8 @@ class ExcitationReport(eqx.Module):
         condition_number: ratio of its largest to smallest eigenvalue.
         channel_rms: RMS of each input channel (before scaling).
         problems: human-readable reasons for a failure (empty when ok).
+        notes: conditions short of a failure (an ill-conditioned Gram that the subspace step
+            regularises), with the figures.
     """
 
     rank: int
@@ -86,6 +92,7 @@ class ExcitationReport(eqx.Module):
     condition_number: float
     channel_rms: np.ndarray
     problems: tuple[str, ...] = eqx.field(static=True)
+    notes: tuple[str, ...] = eqx.field(static=True, default=())
 
     @property
     def ok(self) -> bool:
@@ -163,7 +170,9 @@ def check_excitation(
     below ``max_condition``.  On failure the error names the channels that are
     zero or nearly collinear (from the smallest eigenvector of the channel
     Gram) and, when ``current_a``, ``z`` and ``knots`` are given, says why in
-    battery terms (e.g. "no charging above SoC 0.8: the knot at 0.8 is not
+    battery terms.  A Gram that is only ill-conditioned, while every channel varies over
+    the horizon on its own and no two are collinear, is not a failure: the report's
+    ``notes`` say so and the subspace step regularises it.  Reasons in battery terms (e.g. "no charging above SoC 0.8: the knot at 0.8 is not
     excited in the charge channel").  Raises :class:`ExcitationError` unless
     ``raise_on_failure=False``.
     """
@@ -182,6 +191,7 @@ def check_excitation(
         )
     rms = np.sqrt(np.mean(mu**2, axis=0))
     problems: list[str] = []
+    notes: list[str] = []
     dead = [names[c] for c in np.flatnonzero(rms <= 1e-12 * max(rms.max(), 1e-300))]
     if dead:
         problems.append(f"channel(s) {', '.join(dead)} are identically zero")
@@ -202,14 +212,32 @@ def check_excitation(
                 f"{cev[-1] / max(cev[0], 1e-300):.3g})"
             )
         else:
-            problems.append(
-                f"the input varies too little in time for {block_rows} block rows (block-Hankel Gram "
-                f"rank {rank} of {g.shape[0]}, condition {cond:.3g}); use a richer current profile "
-                "(steps of varying length and amplitude) or fewer block rows"
-            )
+            # each channel on its own must vary over the horizon; a joint Gram that is only
+            # ill-conditioned (piecewise-constant current, slowly changing spline channels) is
+            # regularised by the subspace step instead of refused
+            need = min(block_rows, MIN_CHANNEL_LAGS)
+            flat = []
+            for c in range(m):
+                gc = hankel_gram(scaled[:, c : c + 1], block_rows)
+                evc = np.linalg.eigvalsh(gc)
+                if int(np.count_nonzero(evc > max(evc[-1], 1e-300) * 1e-10)) < need:
+                    flat.append(names[c])
+            if flat:
+                problems.append(
+                    f"the input varies too little in time for {block_rows} block rows: channel(s) "
+                    f"{', '.join(flat)} stay nearly constant over {block_rows} samples (block-Hankel "
+                    f"Gram rank {rank} of {g.shape[0]}, condition {cond:.3g}); use a richer current "
+                    "profile (steps of varying length and amplitude) or fewer block rows"
+                )
+            else:
+                notes.append(
+                    f"the block-Hankel Gram of the scheduling input is ill-conditioned (rank {rank} of "
+                    f"{g.shape[0]}, condition {cond:.3g}, limit {max_condition:.0e}) although every channel "
+                    "varies in time and no two are collinear: the subspace step regularises it"
+                )
     if problems and current_a is not None and z is not None and knots is not None:
         problems += _battery_hints(np.asarray(current_a), np.asarray(z), np.atleast_1d(np.asarray(knots)))
-    report = ExcitationReport(rank, int(g.shape[0]), cond, rms, tuple(problems))
+    report = ExcitationReport(rank, int(g.shape[0]), cond, rms, tuple(problems), tuple(notes))
     if problems and raise_on_failure:
         raise ExcitationError(
             "input is not persistently exciting: " + "; ".join(problems) + ". Move or remove the knots "

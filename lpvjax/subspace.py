@@ -74,6 +74,9 @@ Data = Union[ArrayLike2D, Sequence[ArrayLike2D]]
 
 #: Largest accepted condition number of the (scaled) input part of the Gram matrix.
 PE_COND_LIMIT = 1e12
+#: Ridge (relative to the largest eigenvalue) added to the input rows of a Gram that is not
+#: persistently exciting of order ``2 i`` although no two inputs are collinear at lag 0.
+PE_RIDGE = 1e-10
 #: Relative singular-value cutoff for the row space of ``L22`` (QR fallback path).
 _RCOND_WP = 1e-10
 
@@ -627,6 +630,7 @@ def identify(
     threshold: float = 1e-3,
     max_order: int | None = None,
     stabilise: bool = False,
+    regularise: bool = True,
 ) -> SubspaceResult:
     """Identify ``x[k+1] = A x[k] + B u[k]``, ``y[k] = C x[k] + D u[k]`` by subspace methods.
 
@@ -654,6 +658,12 @@ def identify(
         integrator (SoC drift from a current-sensor offset, an OCV error): the RC reading
         then exists and refinement or the discrepancy workflow can take over.  Complex
         eigenvalues are left alone.
+    regularise
+        Inputs that are distinct at lag 0 but not persistently exciting of order ``2 i``
+        (piecewise-constant currents, spline channels that change slowly) are identified
+        with a small ridge on the input rows of the Gram (:data:`PE_RIDGE`), with a
+        :class:`SubspaceWarning` that gives the condition number; ``False`` refuses them.
+        Inputs collinear at lag 0 are always refused.
 
     Returns
     -------
@@ -670,24 +680,72 @@ def identify(
     """
     with single_thread_lapack():
         return _identify(inputs, outputs, order, block_rows, method, order_rule, threshold,
-                         max_order, stabilise)
+                         max_order, stabilise, regularise)
 
 
-def _identify(inputs, outputs, order, block_rows, method, order_rule, threshold, max_order, stabilise=False):
+class Projection(eqx.Module):
+    """Stage 1 of :func:`identify` on the host: the factor of the Gram and the SVD of the projection.
+
+    Computed once, it gives ``A`` and ``C`` for any order (:meth:`ac`), so that an order
+    search reuses the Gram instead of identifying again.  ``singular_values`` as in
+    :class:`SubspaceResult`.
+    """
+
+    us: list
+    ys: list
+    lag0s: list
+    lengths: list
+    lfac: jax.Array
+    uvec: jax.Array
+    sv: jax.Array
+    rms: np.ndarray
+    singular_values: np.ndarray
+    block_rows: int = eqx.field(static=True)
+    m: int = eqx.field(static=True)
+    l: int = eqx.field(static=True)
+    method: str = eqx.field(static=True)
+    checked_order: int | None = eqx.field(static=True, default=None)
+
+    def ac(self, order: int) -> tuple[np.ndarray, np.ndarray]:
+        """``A`` (n, n) and ``C`` (l, n) in data units for model order ``order``."""
+        i, m, l = self.block_rows, self.m, self.l
+        order = _check_order(order, i, l)
+        a_s, c_s = _ac(self.lfac, self.uvec, self.sv, n=order, i=i, m=m, l=l, method=self.method)
+        a_np = np.asarray(a_s)
+        c_np = np.asarray(c_s) * self.rms[m:, None]
+        if not (np.isfinite(a_np).all() and np.isfinite(c_np).all()):
+            raise SubspaceError(
+                f"A or C came out non-finite (order={order}, block_rows={i}): the order is probably "
+                "larger than the data support (near-zero singular values); choose a smaller order"
+            )
+        return a_np, c_np
+
+    def fit_bdx0(self, a: np.ndarray, c: np.ndarray):
+        """``B``, ``D`` and per-experiment ``x0`` by least squares for given ``A`` and ``C``."""
+        with single_thread_lapack():
+            return _fit_bdx0(self.us, self.ys, self.lag0s, a, c)
+
+
+def projection(
+    inputs: Data,
+    outputs: Data,
+    block_rows: int = 10,
+    method: Literal["n4sid", "moesp"] = "n4sid",
+    regularise: bool = True,
+) -> Projection:
+    """Stage 1 of :func:`identify` (Gram, factor, SVD), reusable for every candidate order."""
+    with single_thread_lapack():
+        return _projection(inputs, outputs, block_rows, method, regularise, None)
+
+
+def _projection(inputs, outputs, block_rows, method, regularise, order) -> Projection:
     us, ys = _as_experiments(inputs, outputs)
     seq = isinstance(inputs, (list, tuple))
     i = _check_block_rows(block_rows)
     mth = _check_method(method)
-    if order_rule not in ("gap", "threshold", "noise-floor"):
-        raise SubspaceError(f"order_rule={order_rule!r} is not known: use 'gap', 'threshold' or 'noise-floor'")
     m, l = us[0].shape[1], ys[0].shape[1]
     if order is not None:
         order = _check_order(order, i, l)
-    if max_order is not None:
-        if isinstance(max_order, bool) or not isinstance(max_order, (int, np.integer)):
-            raise SubspaceError(f"max_order must be a positive integer, got {max_order!r}")
-        if max_order < 1:
-            raise SubspaceError(f"max_order={max_order} is invalid: it must be >= 1")
     _check_samples(us, i, m, l)
     b = 2 * i
     lengths = [u.shape[0] for u in us]
@@ -730,10 +788,33 @@ def _identify(inputs, outputs, order, block_rows, method, order_rule, threshold,
             "data probably span too many orders of magnitude; rescale the channels"
         )
     lam_max, min_pivot = (float(v) for v in np.asarray(pe))
+    ridge = 0.0
     if not (min_pivot > lam_max / PE_COND_LIMIT):  # cheap test; confirm with eigenvalues
         eig = np.linalg.eigvalsh(gp_np[: 2 * m * i, : 2 * m * i])
         if not (eig[0] > eig[-1] / PE_COND_LIMIT):
-            raise SubspaceError(_collinear_message(gp_np, eig, i, m))
+            # inputs collinear at lag 0 (the same samples) cannot be told apart by any horizon:
+            # refuse; inputs that are only too smooth over 2i lags are regularised
+            c0 = gp_np[:m, :m]
+            e0 = np.linalg.eigvalsh(c0)
+            if not regularise or not (e0[0] > e0[-1] / PE_COND_LIMIT):
+                raise SubspaceError(_collinear_message(gp_np, eig, i, m))
+            ridge = float(eig[-1]) * PE_RIDGE
+            cond = float(eig[-1] / eig[0]) if eig[0] > 0 else math.inf
+            warnings.warn(
+                f"the inputs are not persistently exciting of order 2 * block_rows = {2 * i} (input "
+                f"Gram condition {cond:.3g}, limit {PE_COND_LIMIT:.0e}) although every input differs "
+                f"from the others at lag 0: regularised (ridge {PE_RIDGE:.0e} x the largest "
+                "eigenvalue on the input rows of the Gram); the identified model is that of the "
+                "excited directions",
+                SubspaceWarning,
+                stacklevel=3,
+            )
+            gp_r = gp_np.copy()
+            gp_r[np.diag_indices(2 * m * i)] += ridge
+            try:
+                lfac = jax.device_put(np.linalg.cholesky(gp_r))
+            except np.linalg.LinAlgError:
+                lfac = jax.device_put(np.full_like(gp_r, np.nan))
     l_np = np.asarray(lfac)
     project = False
     if not np.isfinite(l_np).all():
@@ -755,6 +836,22 @@ def _identify(inputs, outputs, order, block_rows, method, order_rule, threshold,
             "try fewer block_rows or rescale/clean the data"
         )
 
+    return Projection(us, ys, lag0s, lengths, lfac, uvec, sv, rms_np, sv_np, i, m, l, mth, order)
+
+
+def _identify(inputs, outputs, order, block_rows, method, order_rule, threshold, max_order, stabilise=False,
+              regularise=True):
+    if order_rule not in ("gap", "threshold", "noise-floor"):
+        raise SubspaceError(f"order_rule={order_rule!r} is not known: use 'gap', 'threshold' or 'noise-floor'")
+    if max_order is not None:
+        if isinstance(max_order, bool) or not isinstance(max_order, (int, np.integer)):
+            raise SubspaceError(f"max_order must be a positive integer, got {max_order!r}")
+        if max_order < 1:
+            raise SubspaceError(f"max_order={max_order} is invalid: it must be >= 1")
+    proj = _projection(inputs, outputs, block_rows, method, regularise, order)
+    us, ys, lag0s, lengths, i, l = proj.us, proj.ys, proj.lag0s, proj.lengths, proj.block_rows, proj.l
+    sv_np, mth = proj.singular_values, proj.method
+    order = proj.checked_order
     # ---- order on the host -------------------------------------------------------------------
     nmax = _max_order(i, l)
     if order is None:
@@ -762,14 +859,7 @@ def _identify(inputs, outputs, order, block_rows, method, order_rule, threshold,
         order = choose_order(sv_np, rule=order_rule, threshold=threshold, max_order=cap)
 
     # ---- stage 2: A, C, then B, D, x0 ---------------------------------------------------------
-    a_s, c_s = _ac(lfac, uvec, sv, n=order, i=i, m=m, l=l, method=mth)
-    a_np = np.asarray(a_s)
-    c_np = np.asarray(c_s) * rms_np[m:, None]
-    if not (np.isfinite(a_np).all() and np.isfinite(c_np).all()):
-        raise SubspaceError(
-            f"A or C came out non-finite (order={order}, block_rows={i}): the order is probably "
-            "larger than the data support (near-zero singular values); choose a smaller order"
-        )
+    a_np, c_np = proj.ac(order)
     if stabilise:
         a_np = _stabilised(a_np, max(lengths))
     rho = float(np.max(np.abs(np.linalg.eigvals(a_np))))
