@@ -1,0 +1,204 @@
+"""Physical standard-form fit: bounded time constants, positive resistances at every SoC node.
+
+Subspace identification gives ``A`` and ``C`` with no physics in them: on
+electrochemical or real data the slowest mode often comes out at or above 1
+(slow diffusion, OCV-table error and SoC drift look like an integrator), and
+the least-squares ``B`` and ``D`` may make a resistance negative at some SoC
+node, which breaks interpolation over temperature and can make simulation
+diverge.  This module takes the real eigenvalues of ``A`` and
+
+1. bounds them to time constants in ``[tau_min_s, tau_max_s]``
+   (:func:`bound_eigenvalues`): a near-integrating mode becomes a *bounded
+   slow branch* whose time constant the data can still see;
+2. refits the input gains and feed-through in the RC standard form
+   (``A = diag(lambda)``, ``C = -1``) by least squares on the open-loop
+   simulation, with each test's initial state free, and with every branch
+   resistance ``R_k(z, dir) = b_k / (1 - lambda_k)`` and the series
+   resistance ``R0(z, dir) = -D`` at every SoC node kept at or above a small
+   floor (:func:`fit_standard_form`; a non-negative least squares on the
+   normal equations).
+
+Both steps report what they moved, so nothing is clipped silently.  SoC
+nodes are the spline knots and SoC 1 (:func:`lpvjax.model.node_matrix`); a
+gain is piecewise linear between them, so positive node values make it
+positive at every SoC.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._recurrence import linear_recurrence
+
+#: Node values are kept at or above this fraction of the median |value| of their gain.
+FLOOR_FRACTION = 1e-2
+
+
+@dataclass(frozen=True)
+class StandardFit:
+    """Result of :func:`fit_standard_form`.
+
+    Attributes:
+        B: input gains in standard form, shape (n, 2(s+1)) (spline coefficients per direction).
+        D: feed-through, shape (1, 2(s+1)).
+        x0: initial branch voltages of each test (V), shape (n_tests, n).
+        moved: one line per node value that the positivity bound held (name, node, value).
+        sse: sum of squared residuals (V^2) over all tests.
+    """
+
+    B: np.ndarray
+    D: np.ndarray
+    x0: np.ndarray
+    moved: tuple[str, ...]
+    sse: float
+
+
+def bound_eigenvalues(
+    lam: np.ndarray, dt_s: float, tau_min_s: float, tau_max_s: float
+) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Real eigenvalues ``lam`` moved into ``[exp(-dt/tau_min), exp(-dt/tau_max)]``; lines saying what moved."""
+    lo, hi = np.exp(-dt_s / tau_min_s), np.exp(-dt_s / tau_max_s)
+    new = np.clip(np.asarray(lam, np.float64), lo, hi)
+    notes = []
+    for a, b in zip(lam, new):
+        if a != b:
+            tau = (-dt_s / np.log(a)) if 0 < a < 1 else np.inf
+            what = (f"time constant {tau:.4g} s" if np.isfinite(tau)
+                    else ("an integrator or unstable mode" if a >= 1 else "a non-positive eigenvalue"))
+            notes.append(
+                f"eigenvalue {a:.6g} ({what}) bounded to {b:.6g} (time constant "
+                f"{-dt_s / np.log(b):.4g} s, the bound {tau_max_s if b == hi else tau_min_s:.4g} s)"
+            )
+    return new, tuple(notes)
+
+
+def nnls_gram(S: np.ndarray, r: np.ndarray, max_iter: int | None = None) -> np.ndarray:
+    """Minimise ``0.5 w^T S w - r^T w`` subject to ``w >= 0`` (Lawson-Hanson active set).
+
+    ``S`` symmetric positive (semi)definite (p, p), ``r`` (p,); the normal
+    equations of a least-squares problem.  Exact at convergence (the KKT
+    conditions hold to rounding).
+    """
+    p = r.size
+    passive = np.zeros(p, bool)
+    w = np.zeros(p)
+    tol = 1e-12 * max(float(np.abs(r).max()), 1e-300)
+
+    def solve(mask):
+        z = np.zeros(p)
+        idx = np.flatnonzero(mask)
+        z[idx] = np.linalg.lstsq(S[np.ix_(idx, idx)], r[idx], rcond=1e-13)[0]
+        return z
+
+    for _ in range(max_iter or 3 * p):
+        grad = r - S @ w
+        cand = ~passive & (grad > tol)
+        if not cand.any():
+            break
+        passive[int(np.argmax(np.where(cand, grad, -np.inf)))] = True
+        for _ in range(3 * p):
+            z = solve(passive)
+            neg = passive & (z <= 0)
+            if not neg.any():
+                w = z
+                break
+            alpha = float(np.min(w[neg] / (w[neg] - z[neg])))
+            w = w + alpha * (z - w)
+            passive &= w > 1e-15 * max(float(np.abs(w).max()), 1e-300)
+            w[~passive] = 0.0
+    return np.maximum(w, 0.0)
+
+
+def _node_inverse(knots: np.ndarray) -> np.ndarray:
+    from .model import node_matrix
+
+    return np.linalg.inv(node_matrix(knots))
+
+
+def fit_standard_form(
+    data: Sequence[tuple[np.ndarray, np.ndarray]],
+    lam: np.ndarray,
+    knots: np.ndarray,
+    *,
+    floor_fraction: float | None = FLOOR_FRACTION,
+    node_names: Sequence[str] | None = None,
+) -> StandardFit:
+    """``B``, ``D``, ``x0`` of ``x+ = diag(lam) x + B mu``, ``y = -sum(x) + D mu`` with positive resistances.
+
+    ``data`` is one ``(mu (N, 2(s+1)), y (N,))`` pair per test (scheduling
+    input and over-voltage in V).  Minimises the open-loop squared error of
+    all tests (one free initial state each) subject to ``R_k(node) =
+    b_k(node) / (1 - lam_k) >= floor`` and ``R0(node) = -D(node) >= floor``
+    at every SoC node and direction, with ``floor = floor_fraction`` times the
+    median |node value| of that gain in the unconstrained fit (``None``: no bound, the plain
+    least squares).
+    """
+    lam = np.asarray(lam, np.float64)
+    n, s1 = lam.size, knots.size + 1
+    m = 2 * s1
+    minv = _node_inverse(knots)  # coef = minv @ node values
+    tmat = np.kron(np.eye(2 * (n + 1)), minv)  # node values of every (gain, direction) -> coefficients
+    p = (n + 1) * m
+    S = np.zeros((p, p))
+    r = np.zeros(p)
+    yy = 0.0
+    for mu, y in data:
+        N = y.size
+        # regressors: column (k, j) = -filter_lam_k(mu_j), then D columns mu_j
+        filt = linear_recurrence(lam[:, None, None], np.broadcast_to(mu.T[None], (n, m, N)))[..., :-1]
+        phi = np.concatenate([-filt.reshape(n * m, N).T, mu], axis=1) @ tmat  # (N, p), node-value basis
+        xcol = -(lam[None, :] ** np.arange(N)[:, None])  # x0 response (N, n)
+        g_pp, g_px, g_xx = phi.T @ phi, phi.T @ xcol, xcol.T @ xcol
+        h_p, h_x = phi.T @ y, xcol.T @ y
+        gi = np.linalg.pinv(g_xx, rcond=1e-13, hermitian=True)
+        S += g_pp - g_px @ gi @ g_px.T
+        r += h_p - g_px @ (gi @ h_x)
+        yy += float(y @ y - h_x @ gi @ h_x)
+    # sign so that every bounded variable is a resistance-like positive quantity
+    sign = np.concatenate([np.repeat(1.0 / (1.0 - lam), m), -np.ones(m)])
+    # node value v = w / sign: b = R (1 - lam) for branches, D = -R0
+    scale = np.sqrt(np.maximum(np.diag(S), 1e-300))
+    Ss = S / np.outer(scale, scale)
+    rs = r / scale
+    v_free = np.linalg.lstsq(Ss, rs, rcond=1e-13)[0] / scale
+    w_free = v_free * sign
+    groups = w_free.reshape(n + 1, 2, s1)
+    floor = (-np.inf if floor_fraction is None else floor_fraction) * np.median(np.abs(groups), axis=-1, keepdims=True) * np.ones_like(groups)
+    floor = (floor if floor_fraction is None else np.maximum(floor, 1e-12)).ravel()
+    if np.all(w_free >= floor):
+        v = v_free
+        moved: tuple[str, ...] = ()
+    else:
+        # w = floor + u, u >= 0; in v: v = (floor + u) / sign
+        Sw = S / np.outer(sign, sign)
+        rw = r / sign - Sw @ floor
+        sc = np.sqrt(np.maximum(np.diag(Sw), 1e-300))
+        u = nnls_gram(Sw / np.outer(sc, sc), rw / sc) / sc
+        w = floor + u
+        v = w / sign
+        names = node_names or [f"{x:g}" for x in np.concatenate([knots, [1.0]])]
+        lines = []
+        for idx in np.flatnonzero(w_free < floor):
+            g, d, j = np.unravel_index(idx, (n + 1, 2, s1))
+            what = "R0" if g == n else f"R_{g + 1}"
+            lines.append(
+                f"{what} ({'charge' if d == 0 else 'discharge'}) at SoC node {names[j]}: unconstrained "
+                f"{w_free[idx]:.4g} ohm, kept at {w[idx]:.3g} ohm (>= {floor[idx]:.3g})"
+            )
+        moved = tuple(lines)
+    coef = tmat @ v
+    B = coef[: n * m].reshape(n, m)
+    D = coef[n * m :].reshape(1, m)
+    sse = float(yy - 2 * r @ v + v @ S @ v)
+    # initial states of each test for the chosen gains
+    x0s = []
+    for mu, y in data:
+        N = y.size
+        filt = linear_recurrence(lam[:, None, None], np.broadcast_to(mu.T[None], (n, m, N)))[..., :-1]
+        pred = -np.einsum("knt,kn->t", filt, B) + mu @ D[0]
+        xcol = -(lam[None, :] ** np.arange(N)[:, None])
+        x0s.append(np.linalg.lstsq(xcol, y - pred, rcond=1e-13)[0])
+    return StandardFit(B, D, np.stack(x0s), moved, sse)
