@@ -29,6 +29,7 @@ from .ocv import OCVTable
 from .scheduling import check_excitation, scheduling_input, spline_design, validate_knots
 from ._lti import simulate_lti
 from .standard_form import to_standard_form
+from .trim import knee, trim
 
 #: Default subspace block rows at a 1 s period.  The horizon must see the slow branch: on the
 #: synthetic A123-like cell (tau 15 s and 120 s, 1 mV noise) the slow time constant came back
@@ -215,6 +216,108 @@ def simulate_prepared(model: IsothermalModel, prep: Prepared, x0=None) -> np.nda
     return np.asarray(y[:, 0])
 
 
+#: The fastest time constant allowed, in sampling periods.
+TAU_MIN_PERIODS = 0.2
+#: Default slowest time constant, as a fraction of the longest test.
+TAU_MAX_FRACTION = 0.25
+
+
+def _rms_mv(model_abcd, data: Sequence[Prepared]) -> float:
+    """RMS (mV) over all tests of the open-loop simulation from a zero state."""
+    a, b, c, d = model_abcd
+    se, n = 0.0, 0
+    for p in data:
+        y, _ = simulate_lti(a, b, c, d, p.mu)
+        se += float(np.sum((np.asarray(y[:, 0]) - p.y) ** 2))
+        n += p.y.size
+    return 1e3 * float(np.sqrt(se / n))
+
+
+def _identify_physical(data, knots, period, *, order, max_order, block_rows, method, order_rule, max_tau_s):
+    """Order search and physical fit (see ``identify_isothermal(physical=True)``)."""
+    from .physical import bound_eigenvalues, fit_standard_form
+    from .standard_form import StandardForm
+
+    us, ys = [p.mu for p in data], [p.y[:, None] for p in data]
+    # A and C by shift invariance: with this weighting N4SID's A, C equal PO-MOESP's to rounding
+    # (lpvjax.subspace), and the search over orders costs one small least squares per order
+    proj = subspace.projection(us, ys, block_rows=block_rows, method="moesp")
+    sv = proj.singular_values
+    nmax = (block_rows - 1)
+    n0 = order if order is not None else subspace.choose_order(sv, rule=order_rule, max_order=min(max_order, nmax))
+    longest = max(p.test.duration_s for p in data)
+    tau_max = float(max_tau_s) if max_tau_s is not None else TAU_MAX_FRACTION * longest
+    tau_min = TAU_MIN_PERIODS * period
+    notes: list[str] = []
+    rejected: list[tuple[int, str, float | None]] = []
+    for n in ([order] if order is not None else range(n0, 0, -1)):
+        a, c = proj.ac(n)
+        lam = np.linalg.eigvals(a)
+        if np.any(np.abs(lam.imag) > 1e-9 * np.maximum(np.abs(lam), 1.0)):
+            bought = None
+            if not rejected and np.max(np.abs(lam)) < 1.0:  # what the order the singular values chose buys
+                b_, d_, _ = proj.fit_bdx0(a, c)
+                bought = _rms_mv((a, b_, c, d_), data)
+            pairs = ", ".join(f"{z.real:.5g}{z.imag:+.4g}j" for z in lam if z.imag > 0)
+            rejected.append((n, f"complex eigenvalues {pairs} (an oscillatory mode has no RC reading)", bought))
+            continue
+        lam = np.sort(lam.real)
+        lam_b, moved = bound_eigenvalues(lam, period, tau_min, tau_max)
+        if lam_b.size > 1 and np.min(np.diff(lam_b)) <= 1e-9:
+            rejected.append((n, f"two modes meet at a time-constant bound ({np.round(lam, 6).tolist()})", None))
+            continue
+        notes += list(moved)
+        fit = fit_standard_form([(p.mu, p.y) for p in data], lam_b, knots)
+        notes += [f"positive resistances: {line}" for line in fit.moved]
+        break
+    else:
+        if order is not None:
+            raise LpvjaxError(f"order {order}: {rejected[0][1]}; choose a lower order (or order=None to search).")
+        raise LpvjaxError(
+            f"no order from {n0} down to 1 gives real modes ({'; '.join(r[1] for r in rejected)}); check the "
+            "data (OCV table, SoC drift) or identify with physical=False to see the raw model."
+        )
+    A = np.diag(lam_b)
+    C = -np.ones((1, n))
+    sf = StandardForm(A=A, B=fit.B, C=C, D=fit.D, eigenvalues=lam_b, form="diagonal", transform=np.eye(n))
+    kept = _rms_mv((A, fit.B, C, fit.D), data)
+    for o, why, bought in rejected:
+        gain = f"; unconstrained it would fit to {bought:.3g} mV RMS" if bought is not None else ""
+        notes.append(f"order {o} rejected: {why}{gain} (order {n} kept: {kept:.3g} mV)")
+    res = subspace.SubspaceResult(
+        A=A, B=fit.B, C=C, D=fit.D, x0=fit.x0, singular_values=sv, order=n, block_rows=block_rows, method=method
+    )
+    return res, sf, tuple(notes)
+
+
+def _identify_raw(us, ys, order, max_order, block_rows, method, order_rule, stabilise, temp):
+    """The plain subspace result in standard form (``identify_isothermal(physical=False)``)."""
+    kw = dict(block_rows=block_rows, method=method, stabilise=stabilise)
+    if order is None:
+        try:  # one pass: the order is chosen from the singular values inside the same call
+            res = subspace.identify(us, ys, order=None, order_rule=order_rule, max_order=max_order, **kw)
+        except subspace.UnstableModelError:
+            res = None
+        if res is None:
+            sv = subspace.identify(us, ys, order=1, **kw).singular_values
+            order = subspace.choose_order(sv, rule=order_rule, max_order=max_order)
+            while True:
+                try:
+                    res = subspace.identify(us, ys, order=order, **kw)
+                    break
+                except subspace.UnstableModelError as e:
+                    if order == 1:
+                        raise
+                    warnings.warn(f"{temp:g} degC: order {order}: {e}; trying order {order - 1}", stacklevel=3)
+                    order -= 1
+    else:
+        res = subspace.identify(us, ys, order=order, max_order=max_order, **kw)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sf = to_standard_form(res.A, res.B, res.C, res.D)
+    return res, sf, tuple(str(w.message) for w in caught)
+
+
 def identify_isothermal(
     tests: Sequence[Test],
     ocv: OCVTable,
@@ -228,6 +331,9 @@ def identify_isothermal(
     order_rule: str = "noise-floor",
     check: bool = True,
     stabilise: bool = False,
+    physical: bool = True,
+    max_tau_s: float | None = None,
+    trim_knee: bool = True,
 ) -> IsothermalResult:
     """Identify the isothermal LPV model of ``tests`` (all at one soak temperature).
 
@@ -246,9 +352,20 @@ def identify_isothermal(
             averaged down to it (anti-aliasing), data sampled slower keep their
             own period. ``None`` keeps the slowest test's period.
         check: run the persistence-of-excitation check first.
-        stabilise: move real eigenvalues outside (0, 1) inside and refit B, D (see
-            :func:`lpvjax.subspace.identify`): for data with SoC drift, whose slowest mode
-            otherwise comes out as an integrator with no RC reading.
+        physical: (default) return a stable RC model whatever the data: the order search
+            stops at the highest order (at most the one the singular values choose) whose
+            modes are real; its time constants are bounded to ``[period / 5, max_tau_s]``
+            and B, D are refitted in standard form with every resistance positive at every
+            SoC node (:mod:`lpvjax.physical`).  Every rejected order, bounded mode and
+            held node is reported in the model's ``notes`` (and warned).  ``False``: the
+            plain subspace result, brought to standard form (real modal form for complex
+            modes), as in the paper.
+        trim_knee: cut each test's end-of-discharge knee (:func:`lpvjax.trim.knee`), reported
+            in the notes.
+        max_tau_s: the slowest time constant allowed (s); default a quarter of the longest
+            test, so that the data see a few time constants of every branch.
+        stabilise: only with ``physical=False``: move real eigenvalues outside (0, 1)
+            inside and refit B, D (see :func:`lpvjax.subspace.identify`).
 
     The model's eigenvalues within 1e-3 of 1 (time constants above ~1000
     samples) trigger a warning that suggests a longer period.
@@ -263,44 +380,36 @@ def identify_isothermal(
             "temperature on its own (lpvjax fit does this for a campaign)."
         )
     knots = validate_knots(soc_knots)
+    knee_notes: list[str] = []
+    if trim_knee:
+        knees = [knee(t, ocv) for t in tests]
+        knee_notes = [k.describe() for k in knees if k is not None]
+        tests = [trim(t, k) for t, k in zip(tests, knees)]
     period = common_period(tests, period_s)
     data = [prepare(t, ocv, knots, period) for t in tests]
     _check_knots_covered(knots, data)
+    excitation_notes: tuple[str, ...] = ()
     if check:
-        check_excitation(
+        excitation_notes = check_excitation(
             np.concatenate([p.mu for p in data]),
             2 * block_rows,
             knots=knots,
             current_a=np.concatenate([p.test.current_a for p in data]),
             z=np.concatenate([p.z for p in data]),
-        )
+        ).notes
     us, ys = [p.mu for p in data], [p.y[:, None] for p in data]
-    kw = dict(block_rows=block_rows, method=method, stabilise=stabilise)
-    if order is None:
-        # singular values first, order on the host; an order whose A comes out too unstable to
-        # fit B and D is lowered (reported in the notes), as the paper also met
-        try:  # one pass: the order is chosen from the singular values inside the same call
-            res = subspace.identify(us, ys, order=None, order_rule=order_rule, max_order=max_order, **kw)
-        except subspace.UnstableModelError:
-            res = None
-        if res is None:
-            sv = subspace.identify(us, ys, order=1, **kw).singular_values
-            order = subspace.choose_order(sv, rule=order_rule, max_order=max_order)
-            while True:
-                try:
-                    res = subspace.identify(us, ys, order=order, **kw)
-                    break
-                except subspace.UnstableModelError as e:
-                    if order == 1:
-                        raise
-                    warnings.warn(f"{temps[0]:g} degC: order {order}: {e}; trying order {order - 1}", stacklevel=2)
-                    order -= 1
+    notes: list[str] = knee_notes + list(excitation_notes)
+    if physical:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            res, sf, phys_notes = _identify_physical(
+                data, knots, period, order=order, max_order=max_order, block_rows=block_rows, method=method,
+                order_rule=order_rule, max_tau_s=max_tau_s,
+            )
+        notes += [str(w.message) for w in caught] + list(phys_notes)
     else:
-        res = subspace.identify(us, ys, order=order, max_order=max_order, **kw)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        sf = to_standard_form(res.A, res.B, res.C, res.D)
-    notes = [str(w.message) for w in caught]
+        res, sf, raw_notes = _identify_raw(us, ys, order, max_order, block_rows, method, order_rule, stabilise, temps[0])
+        notes += list(raw_notes)
     lam = np.abs(sf.eigenvalues)
     slow = lam[lam > 1.0 - 1e-3]
     if slow.size:

@@ -22,6 +22,7 @@ from .isothermal import DEFAULT_BLOCK_ROWS, IsothermalResult, identify_isotherma
 from .model import LPVModel, check_temperatures, from_isothermal
 from .ocv import OCVTable
 from .simulate import simulate
+from .trim import Knee, knee, trim
 
 DEFAULT_KNOTS = tuple(np.round(np.arange(0.1, 0.95, 0.1), 10))
 
@@ -85,6 +86,7 @@ class CampaignFit(eqx.Module):
     isothermal: tuple[IsothermalResult, ...]
     order: int = eqx.field(static=True)
     order_votes: tuple[tuple[float, int], ...] = eqx.field(static=True)
+    knees: tuple[Knee, ...] = eqx.field(static=True, default=())
 
 
 def fit_campaign(
@@ -99,6 +101,9 @@ def fit_campaign(
     order_rule: str = "noise-floor",
     progress: Callable[[str], None] | None = None,
     stabilise: bool = False,
+    physical: bool = True,
+    max_tau_s: float | None = None,
+    trim_knee: bool = True,
 ) -> CampaignFit:
     """Identify every temperature of ``campaign`` and interpolate into one LPV model.
 
@@ -110,22 +115,37 @@ def fit_campaign(
     order is lowered step by step, and each step is reported.  ``soc_knots`` default to every
     10 % inside the SoC range that all temperatures cover.  ``stabilise`` moves real
     eigenvalues outside (0, 1) inside at every temperature (see
-    :func:`lpvjax.subspace.identify`), for data with SoC drift.
+    :func:`lpvjax.subspace.identify`), for data with SoC drift.  ``physical``,
+    ``max_tau_s``: see :func:`~lpvjax.isothermal.identify_isothermal` (every isothermal
+    model stable, with positive resistances at every SoC node).  ``trim_knee`` cuts each
+    fit test's end-of-discharge knee (:mod:`lpvjax.trim`) before the knots are placed;
+    the trims are in ``CampaignFit.knees``.
     """
     ocv = campaign_ocv(campaign)
     fit_tests = campaign.select(role="fit")
     if not fit_tests:
         raise LpvjaxError(f"{campaign.path or 'campaign'}: has no dataset with role 'fit'.")
-    knots = np.asarray(soc_knots, float) if soc_knots is not None else default_knots(fit_tests)
     say = progress or (lambda msg: None)
+    knees: tuple[Knee, ...] = ()
+    if trim_knee:  # the knee is cut before the knots are placed: they serve the SoC range kept
+        found = [knee(t, ocv) for t in fit_tests]
+        knees = tuple(k for k in found if k is not None)
+        fit_tests = tuple(trim(t, k) for t, k in zip(fit_tests, found))
+        for k in knees:
+            say(k.describe())
+    knots = np.asarray(soc_knots, float) if soc_knots is not None else default_knots(fit_tests)
+
+    def select(temp: float) -> tuple[Test, ...]:
+        return tuple(t for t in fit_tests if abs(t.temperature_c - temp) < 1e-9)
+
     temps = sorted({t.temperature_c for t in fit_tests})
     results: dict[float, IsothermalResult] = {}
     for temp in temps:
         say(f"identifying {temp:g} degC ...")
         results[temp] = identify_isothermal(
-            campaign.select(role="fit", temperature_c=temp), ocv, knots, order=order,
+            select(temp), ocv, knots, order=order,
             max_order=max_order, block_rows=block_rows, method=method, period_s=period_s, order_rule=order_rule,
-            stabilise=stabilise,
+            stabilise=stabilise, physical=physical, max_tau_s=max_tau_s, trim_knee=False,
         )
     votes = tuple((temp, results[temp].model.order) for temp in temps)
 
@@ -137,9 +157,9 @@ def fit_campaign(
                 continue
             say(f"identifying {temp:g} degC with the common order {o} ...")
             out[temp] = identify_isothermal(
-                campaign.select(role="fit", temperature_c=temp), ocv, knots, order=o,
+                select(temp), ocv, knots, order=o,
                 max_order=max_order, block_rows=block_rows, method=method, period_s=period_s,
-                stabilise=stabilise,
+                stabilise=stabilise, physical=physical, max_tau_s=max_tau_s, trim_knee=False,
             )
         return out
 
@@ -165,11 +185,11 @@ def fit_campaign(
         common = order
     iso = tuple(results[t] for t in temps)
     model = from_isothermal([r.model for r in iso])
-    return CampaignFit(model, iso, int(common), votes)
+    return CampaignFit(model, iso, int(common), votes, knees)
 
 
 class TestScore(eqx.Module):
-    """RMS voltage error (mV) of a model on one test."""
+    """RMS voltage error (mV) of a model on one test (without its end-of-discharge knee, if trimmed)."""
 
     __test__ = False  # not a pytest test class
 
@@ -178,6 +198,7 @@ class TestScore(eqx.Module):
     temperature_c: float
     rms_mv: float
     rms_mv_soc_5_95: float
+    knee_trimmed_s: float = 0.0
 
     def as_dict(self) -> dict:
         return {
@@ -186,17 +207,26 @@ class TestScore(eqx.Module):
             "temperature_c": self.temperature_c,
             "rms_mv": self.rms_mv,
             "rms_mv_soc_5_95": self.rms_mv_soc_5_95,
+            "knee_trimmed_s": self.knee_trimmed_s,
         }
 
 
-def rms_errors(model: LPVModel, test: Test, ocv: OCVTable, *, extrapolate: bool = False) -> TestScore:
-    """Simulate ``model`` on ``test`` from a zero state; RMS (mV) overall and over SoC 5-95 %."""
-    sim = simulate(model, test, ocv, extrapolate=extrapolate)
-    err = np.asarray(sim.voltage_v) - test.voltage_v
+def rms_errors(model: LPVModel, test: Test, ocv: OCVTable, *, extrapolate: bool = False,
+               trim_knee: bool = True) -> TestScore:
+    """Simulate ``model`` on ``test`` from a zero state; RMS (mV) overall and over SoC 5-95 %.
+
+    With ``trim_knee`` the test's end-of-discharge knee (:func:`lpvjax.trim.knee`), which
+    identification trims too, is left out of the score; ``knee_trimmed_s`` says how much.
+    """
+    at = knee(test, ocv) if trim_knee else None
+    scored = trim(test, at)
+    sim = simulate(model, scored, ocv, extrapolate=extrapolate)
+    err = np.asarray(sim.voltage_v) - scored.voltage_v
     mid = (sim.soc >= 0.05) & (sim.soc <= 0.95)
     rms_mid = float(1e3 * np.sqrt(np.mean(err[mid] ** 2))) if mid.any() else float("nan")
     name = test.source.rsplit("/", 1)[-1]
-    return TestScore(name, test.role, test.temperature_c, float(1e3 * np.sqrt(np.mean(err**2))), rms_mid)
+    return TestScore(name, test.role, test.temperature_c, float(1e3 * np.sqrt(np.mean(err**2))), rms_mid,
+                     0.0 if at is None else at.trimmed_s)
 
 
 def validate_campaign(
