@@ -150,7 +150,30 @@ def simulate(
     )
     y, xs = y[:n], xs[:n]
     v = ocv(z, temp, extrapolate=extrapolate) + y
+    check_voltage(v, test)
     return Simulation(test.time_s, v, y, xs, z, temp)
+
+
+#: Physical bounds (V) of a simulated terminal voltage; outside them the model has diverged.
+VOLTAGE_BOUNDS_V = (0.0, 5.0)
+
+
+def check_voltage(voltage_v, test) -> None:
+    """Raise :class:`LpvjaxError` naming the test and the time where a simulated voltage leaves
+    :data:`VOLTAGE_BOUNDS_V` or is not finite (a diverging model), instead of returning it."""
+    if isinstance(voltage_v, jax.core.Tracer):  # under jit or grad: nothing concrete to check
+        return
+    v = np.asarray(voltage_v)
+    lo, hi = VOLTAGE_BOUNDS_V
+    bad = np.flatnonzero(~np.isfinite(v) | (v <= lo) | (v >= hi))
+    if bad.size:
+        k = int(bad[0])
+        raise LpvjaxError(
+            f"{test.source}: the simulated voltage leaves the physical range ({lo:g}, {hi:g}) V at t = "
+            f"{float(test.time_s[k]):.6g} s (sample {k}, {float(v[k]):.4g} V; {bad.size} samples outside): the "
+            "model diverges on this test. Check the model's resistances and time constants (lpvjax fit makes "
+            "them physical), or whether the test leaves the model's SoC or temperature range."
+        )
 
 
 def _simulate_extended(model, test, ocv, x0, use_measured_temperature: bool, extrapolate: bool) -> Simulation:
@@ -170,5 +193,6 @@ def _simulate_extended(model, test, ocv, x0, use_measured_temperature: bool, ext
     z = soc(test)
     temp = np.full_like(z, test.temperature_c)
     v = ocv(z, temp, extrapolate=extrapolate) + y
+    check_voltage(v, test)
     return Simulation(test.time_s, v, y, jnp.zeros((z.shape[0], 0)), z, temp)
 
