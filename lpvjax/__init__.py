@@ -11,6 +11,7 @@ whole process; see :mod:`lpvjax._x64`.
 """
 
 from . import _x64 as _x64
+from . import _cache as _cache
 from . import effects as effects
 from . import synthetic as synthetic
 from .campaign import Campaign as Campaign

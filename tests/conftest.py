@@ -1,6 +1,10 @@
 """Shared fixtures.  Importing lpvjax enables float64 in JAX for the whole run."""
 
+import os
 from pathlib import Path
+
+# compile counters in the tests need real compilations: no persistent cache in the test run
+os.environ["LPVJAX_CACHE_DIR"] = "off"
 
 import numpy as np
 import pytest
