@@ -1,0 +1,197 @@
+"""Identification that survives electrochemical data: excitation, physical models, the knee, divergence.
+
+Oracles: scipy's NNLS for the active-set solver, a known RC truth for the
+standard-form fit, and a PyBaMM DFN campaign (the model class lpvjax fits is
+not the truth there) for the end-to-end checks.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+import lpvjax
+from lpvjax._recurrence import linear_recurrence
+from lpvjax.errors import ExcitationError, LpvjaxError
+from lpvjax.physical import bound_eigenvalues, fit_standard_form, nnls_gram
+from lpvjax.scheduling import check_excitation, scheduling_input
+from lpvjax.subspace import SubspaceWarning, identify
+from lpvjax.trim import knee, trim
+
+
+def test_nnls_gram_matches_scipy(rng):
+    from scipy.optimize import nnls
+
+    for _ in range(10):
+        a = rng.standard_normal((80, 15))
+        b = rng.standard_normal(80)
+        np.testing.assert_allclose(nnls_gram(a.T @ a, a.T @ b), nnls(a, b)[0], atol=1e-9)
+
+
+def test_bound_eigenvalues_reports_what_moved():
+    lam, notes = bound_eigenvalues(np.array([0.5, 0.999, 1.002]), 1.0, 0.2, 100.0)
+    assert lam[0] == 0.5 and lam[1] == lam[2] == pytest.approx(np.exp(-1.0 / 100.0))
+    assert len(notes) == 2 and "integrator or unstable" in notes[1] and "bound 100 s" in notes[1]
+
+
+def _rc_data(rng, lam, knots, b_nodes, d_nodes, n=6000, noise=1e-4):
+    """Over-voltage of a known standard-form model (node values -> coefficients) on a random profile."""
+    from lpvjax.model import node_matrix
+
+    minv = np.linalg.inv(node_matrix(knots))
+    i = np.repeat(rng.uniform(-3, 3, n // 20) * (rng.random(n // 20) > 0.3), 20)
+    z = 0.9 - np.cumsum(np.maximum(i, 0)) * 0.7 / np.sum(np.maximum(i, 0))
+    mu = np.asarray(scheduling_input(i, z, knots))
+    B = np.stack([np.concatenate([minv @ bn[0], minv @ bn[1]]) for bn in b_nodes])
+    D = np.concatenate([minv @ d_nodes[0], minv @ d_nodes[1]])[None, :]
+    x = linear_recurrence(lam[:, None], (mu @ B.T).T)[:, :-1]
+    y = -x.sum(0) + mu @ D[0] + noise * rng.standard_normal(n)
+    return mu, y, B, D
+
+
+def test_standard_form_fit_recovers_a_known_rc_model(rng):
+    knots = np.array([0.3, 0.6])
+    lam = np.array([0.8, 0.98])
+    b_nodes = [(np.array([2.0, 2.5, 3.0]) * 1e-3, np.array([1.5, 2.0, 2.2]) * 1e-3),
+               (np.array([4.0, 3.0, 3.5]) * 1e-4, np.array([3.0, 2.0, 2.5]) * 1e-4)]
+    d_nodes = (-np.array([30.0, 25.0, 28.0]) * 1e-3, -np.array([35.0, 30.0, 31.0]) * 1e-3)
+    mu, y, B, D = _rc_data(rng, lam, knots, b_nodes, d_nodes)
+    fit = fit_standard_form([(mu, y)], lam, knots)
+    assert fit.moved == ()
+    np.testing.assert_allclose(fit.D, D, atol=2e-4)
+    np.testing.assert_allclose(fit.B, B, atol=2e-4)
+
+
+def test_standard_form_fit_holds_negative_nodes_and_says_so(rng):
+    knots = np.array([0.3, 0.6])
+    lam = np.array([0.8, 0.98])
+    # the slow branch's charge gain is truly negative at one node: unconstrained LS follows it
+    b_nodes = [(np.array([2.0, 2.5, 3.0]) * 1e-3, np.array([1.5, 2.0, 2.2]) * 1e-3),
+               (np.array([4.0, -3.0, 3.5]) * 1e-4, np.array([3.0, 2.0, 2.5]) * 1e-4)]
+    d_nodes = (-np.array([30.0, 25.0, 28.0]) * 1e-3, -np.array([35.0, 30.0, 31.0]) * 1e-3)
+    mu, y, _, _ = _rc_data(rng, lam, knots, b_nodes, d_nodes)
+    fit = fit_standard_form([(mu, y)], lam, knots)
+    assert len(fit.moved) >= 1 and any("R_2 (charge) at SoC node 0.6" in m for m in fit.moved)
+    from lpvjax.model import node_matrix
+
+    M = node_matrix(knots)
+    s1 = knots.size + 1
+    for k in range(2):
+        for d in range(2):
+            assert np.all(M @ fit.B[k, d * s1:(d + 1) * s1] / (1 - lam[k]) > 0)
+        assert np.all(-(M @ fit.D[0, k * s1:(k + 1) * s1]) > 0)
+    # optimality: no better than the unconstrained fit, no worse than a feasible point built
+    # from it (its negative node held at the same floor, the initial state zero)
+    free = fit_standard_form([(mu, y)], lam, knots, floor_fraction=None)
+    assert free.moved == () and free.sse <= fit.sse
+    minv = np.linalg.inv(M)
+    b_alt = free.B.copy()
+    nodes = M @ b_alt[1, :s1]
+    nodes[1] = fit_nodes = (M @ fit.B[1, :s1])[1]
+    b_alt[1, :s1] = minv @ nodes
+    assert fit_nodes == pytest.approx(float(fit.moved[0].split("kept at ")[1].split(" ohm")[0]) * (1 - lam[1]), rel=1e-2)
+    x = linear_recurrence(lam[:, None], (mu @ b_alt.T).T)[:, :-1]
+    sse_alt = float(np.sum((y - (-x.sum(0) + mu @ free.D[0])) ** 2))
+    assert fit.sse <= sse_alt
+
+
+def _collapsing_test(knee_at: bool):
+    n = 4000
+    t = np.arange(n, dtype=float)
+    i = np.where((t // 50) % 2 == 0, 2.3, 0.0)
+    i[:100] = 0.0
+    q = 2.3
+    z = 0.9 - np.concatenate([[0.0], np.cumsum(i[:-1])]) / 3600 / q
+    ocv = lpvjax.make_ocv_table(np.linspace(0, 1, 101), 25.0, 3.2 + 0.1 * np.linspace(0, 1, 101))
+    v = 3.2 + 0.1 * z - 0.03 * i
+    if knee_at:
+        v = v - np.where(z < z.min() + 0.05, 0.4 * (i > 0) * (z.min() + 0.05 - z) / 0.05, 0.0)
+    test = lpvjax.make_test(t, i, v, temperature_c=25.0, initial_soc=0.9, capacity_ah=q, source="knee.csv")
+    return test, ocv
+
+
+def test_knee_is_found_and_trimmed_at_a_segment_start():
+    test, ocv = _collapsing_test(True)
+    k = knee(test, ocv)
+    assert k is not None and 0 < k.index < test.n_samples and k.peak_mv > 2 * k.reference_mv
+    assert test.current_a[k.index - 1] == 0.0 and test.current_a[k.index] > 0  # just after a rest
+    short = trim(test, k)
+    assert short.n_samples == k.index and "knee.csv: trimmed the last" in k.describe()
+    plain, ocv = _collapsing_test(False)
+    assert knee(plain, ocv) is None and trim(plain, None) is plain
+
+
+def test_ill_conditioned_gram_is_a_note_and_unexcited_channel_an_error(rng):
+    # every channel varies and none is collinear with another, but the second is the first one
+    # delayed by a sample: the block-Hankel Gram is singular without any channel being unexcited
+    n = 6000
+    u1 = np.repeat(rng.uniform(-2, 2, n // 5 + 1), 5)[: n + 1]
+    mu = np.stack([u1[1:], u1[:-1], rng.standard_normal(n)], axis=1)
+    rep = check_excitation(mu, 20)
+    assert rep.ok and rep.notes and "regularises" in rep.notes[0] and rep.rank < rep.size
+    with pytest.raises(ExcitationError, match="stay nearly constant"):
+        check_excitation(np.ones((3000, 1)), 10)
+
+
+def test_subspace_regularises_inputs_that_are_only_too_smooth(rng):
+    # two inputs that differ at every sample, but one is the other delayed by a sample: the
+    # block-Hankel rows coincide (a Gram that is singular), the inputs are not collinear
+    n = 5000
+    u1 = np.repeat(rng.standard_normal(n // 5 + 1), 5)[: n + 1]
+    u = np.stack([u1[1:], u1[:-1]], axis=1)
+    x = linear_recurrence(0.9, u @ [0.5, 0.2])[:-1]
+    y = x + 0.2 * u[:, 0] + 1e-3 * rng.standard_normal(n)
+    with pytest.warns(SubspaceWarning, match="regularised"):
+        res = identify(u, y, order=1, block_rows=10)
+    assert abs(float(np.asarray(res.A)[0, 0]) - 0.9) < 0.02
+    with pytest.raises(lpvjax.SubspaceError):
+        identify(u, y, order=1, block_rows=10, regularise=False)
+
+
+def test_diverging_simulation_names_test_and_time():
+    c = lpvjax.synthetic.make_campaign((25.0,), validate_temperatures=())
+    test = c.tests[0]
+    m = lpvjax.synthetic.true_model(temperatures=(25.0,))
+    bad = m.__class__(m.temperatures_c, m.knots, m.log_tau, m.r_coef * 1e4, m.r0_coef, m.interpolation, m.soc_range)
+    with pytest.raises(LpvjaxError, match=r"step_25C.csv: the simulated voltage leaves the physical range .* at t = "):
+        lpvjax.simulate(bad, test, c.ocv)
+
+
+# --------------------------------------------------------------------------
+# a PyBaMM DFN campaign: the model class is not the truth
+
+
+@pytest.fixture(scope="module")
+def dfn_campaign():
+    pytest.importorskip("pybamm")
+    from lpvjax.synthetic.dfn import Protocol, make_physics_campaign
+
+    protocols = (
+        Protocol("step", (10.0, 30.0), options=dict(start_soc=0.9, end_soc=0.3, durations_s=(10.0, 120.0),
+                                                     zone_rest_s=300.0)),
+        Protocol("pulse", (30.0,), options=dict(start_soc=0.9, end_soc=0.6, discharge_c_rates=(2.0, 3.0),
+                                                charge_c_rates=(2.0, 3.0), pulses_per_zone=8)),
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return make_physics_campaign(protocols=protocols, seed=11, dt_s=1.0)
+
+
+@pytest.mark.slow
+def test_dfn_campaign_fits_with_defaults_and_models_are_physical(dfn_campaign):
+    c = dfn_campaign
+    assert [t.role for t in c.tests] == ["fit", "fit", "validate"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fit = lpvjax.fit_campaign(c)
+    for r in fit.isothermal:
+        ec = lpvjax.equivalent_circuit(r.model, np.linspace(0, 1, 51))
+        assert np.all(ec.r0_ohm > 0) and np.all(ec.r_ohm > 0) and np.all((ec.tau_s > 0) & np.isfinite(ec.tau_s))
+        assert np.all(np.abs(r.model.eigenvalues) < 1)
+    scores = lpvjax.validate_campaign(fit.model, c)
+    by = {s.file: s.rms_mv for s in scores}
+    # the paper's M1 figures for real A123 data at 25-35 degC are 8-13 mV; a DFN cell is no harder
+    assert by["step_30C.csv"] < 12.0 and by["step_10C.csv"] < 25.0
+    assert by["pulse_30C.csv"] < 3 * by["step_30C.csv"]
