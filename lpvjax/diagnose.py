@@ -50,6 +50,7 @@ from jax.flatten_util import ravel_pytree
 from ._lapack_threads import single_thread_lapack
 from .data import Test
 from .effects import EFFECTS, Effect, ExtendedModel, effect_class, split_model
+from .trim import trim_knees
 from .errors import LpvjaxError
 from .model import check_temperatures
 from .ocv import OCVTable
@@ -493,7 +494,7 @@ def diagnose(
             linearised score are told apart here.  ``confirm=0`` names by the linearised
             criteria alone (fast, less reliable).
     """
-    tests = list(tests)
+    tests, _ = trim_knees(list(tests), ocv)  # the end-of-discharge knee is outside every candidate
     fit, held = split_tests(tests)
     if not fit:
         raise DiagnoseError("diagnose: no fit tests (role 'fit'); the candidates are fitted on them.")
@@ -635,7 +636,7 @@ def repair(
     round credit any flexible effect with what is only more refitting.  The refit uses the fit
     tests; the gap is reported on the fit and held-out tests.
     """
-    tests = list(tests)
+    tests, _ = trim_knees(list(tests), ocv)  # the end-of-discharge knee is outside every candidate
     fit, held = split_tests(tests)
     if not fit:
         raise DiagnoseError("repair: no fit tests (role 'fit') to refit on.")

@@ -54,6 +54,7 @@ from .model import (
     temperature_weights,
 )
 from .ocv import OCVTable, check_coverage
+from .trim import trim_knees
 from .simulate import sample_periods
 
 _X0_SCALE = 0.01  # V per unit of the x0 parameter
@@ -424,6 +425,7 @@ def refine(
     interpolation: str | None = "arrhenius",
     progress: bool | Callable[[int, float], None] = False,
     fit_base: bool = True,
+    trim_knee: bool = True,
 ) -> RefineResult:
     """Refine ``model`` on ``tests`` (all temperatures jointly) by Levenberg-Marquardt.
 
@@ -456,8 +458,14 @@ def refine(
         fit_base: False keeps the base model fixed and fits only the effects (and the
             initial states if asked): a few parameters, fast; how the discrepancy
             workflow scores a candidate effect.
+        trim_knee: leave out each test's end-of-discharge knee (:mod:`lpvjax.trim`), as
+            identification does; each trim is warned.
     """
     tests = list(tests)
+    if trim_knee:
+        tests, knees = trim_knees(tests, ocv)
+        for k in knees:
+            warnings.warn(k.describe(), stacklevel=2)
     if not tests:
         raise LpvjaxError("refine: no tests given.")
     base, effects = split_model(model)

@@ -18,11 +18,15 @@ sample is kept whole.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import numpy as np
 
 from .data import Test, make_test, overvoltage, soc
+
+#: Key of :attr:`Test.extra` that marks a test :func:`trim` cut (with the seconds cut).
+TRIMMED_KEY = "knee_trimmed_s"
 
 #: Defaults of :func:`knee`.
 KNEE_FACTOR = 2.0
@@ -60,7 +64,12 @@ class Knee:
 
 
 def knee(test: Test, ocv, *, factor: float = KNEE_FACTOR, tail_fraction: float = KNEE_TAIL_FRACTION) -> Knee | None:
-    """The end-of-discharge knee of ``test`` (see the module docstring), or ``None``."""
+    """The end-of-discharge knee of ``test`` (see the module docstring), or ``None``.
+
+    A test that :func:`trim` already cut has none (trimming is idempotent).
+    """
+    if any(k == TRIMMED_KEY for k, _ in test.extra):
+        return None
     z = soc(test)
     y = np.abs(overvoltage(test, ocv, extrapolate=True))
     lo, hi = float(z.min()), float(z.max())
@@ -96,5 +105,11 @@ def trim(test: Test, at: Knee | None) -> Test:
         initial_soc=test.initial_soc, capacity_ah=test.capacity_ah,
         coulombic_efficiency=test.coulombic_efficiency, role=test.role,
         measured_temperature_c=None if test.measured_temperature_c is None else test.measured_temperature_c[:k],
-        source=test.source, extra=test.extra,
+        source=test.source, extra=test.extra + ((TRIMMED_KEY, json.dumps(at.trimmed_s)),),
     )
+
+
+def trim_knees(tests, ocv) -> tuple[list[Test], tuple[Knee, ...]]:
+    """Every test without its knee, and the knees found (to report)."""
+    found = [knee(t, ocv) for t in tests]
+    return [trim(t, k) for t, k in zip(tests, found)], tuple(k for k in found if k is not None)

@@ -1,0 +1,55 @@
+#!/usr/bin/env python3
+"""Write a physics-based (PyBaMM) campaign folder for the benchmarks (``pip install -e ".[pybamm]"``).
+
+    python benchmarks/make_dfn_campaign.py OUT                      # paper protocol, Prada2013 LFP, DFN
+    python benchmarks/make_dfn_campaign.py OUT --variant hysteresis # LFP one-state hysteresis OCP
+    python benchmarks/make_dfn_campaign.py OUT --variant entropic   # dU/dT, OCV measured at 25 degC only
+    python benchmarks/make_dfn_campaign.py OUT --cell Chen2020      # NMC811 (LG M50)
+    python benchmarks/make_dfn_campaign.py OUT --protocol hppc,drive --temperatures 10,25,40
+
+The paper's protocol (step tests 90 -> 10 %% SoC for fitting, capped at 1 C at or below
+0 degC; 2-3 C pulses 90 -> 50 %% at 15-45 degC for validation), 1 mV / 5 mA noise, 1 s
+sampling, the OCV from C/50 discharge and charge at 25 degC.  About 20 s of DFN time per
+test on one core; the README's tables used seed 7.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+
+from lpvjax.synthetic.dfn import PROTOCOLS, Protocol, paper_protocol, write_physics_campaign
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("out", help="campaign folder to write")
+    ap.add_argument("--cell", default="Prada2013", help="PyBaMM parameter set (default Prada2013)")
+    ap.add_argument("--variant", choices=("hysteresis", "entropic"), default=None)
+    ap.add_argument("--model", default="DFN", choices=("DFN", "SPMe", "SPM"))
+    ap.add_argument("--temperatures", default="-5,0,5,15,25,35,45", help="degC, comma-separated")
+    ap.add_argument("--protocol", default="paper",
+                    help=f"'paper' or a comma-separated list of {sorted(PROTOCOLS)} (default paper)")
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--dt", type=float, default=1.0, help="sampling period (s)")
+    args = ap.parse_args(argv)
+    temps = tuple(float(t) for t in args.temperatures.split(","))
+    if args.protocol == "paper":
+        protocols = paper_protocol(temps)
+    else:
+        protocols = tuple(Protocol(k.strip(), temps) for k in args.protocol.split(","))
+    t0 = time.time()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        path = write_physics_campaign(
+            args.out, parameter_set=args.cell, protocols=protocols, variant=args.variant, model=args.model,
+            seed=args.seed, dt_s=args.dt, progress=lambda m: print(f"{time.time() - t0:7.1f} s  {m}", file=sys.stderr),
+        )
+    print(f"wrote {path} in {time.time() - t0:.0f} s", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
