@@ -14,15 +14,17 @@ from __future__ import annotations
 import difflib
 import json
 import os
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
 import equinox as eqx
 import numpy as np
 
-from .data import ROLES, Test, make_test
-from .errors import DataError
-from .ocv import OCVTable, make_ocv_table
+from .data import MAX_COULOMBIC_EFFICIENCY, ROLES, Test, make_test
+from ._io import atomic_write_text, excerpt, read_text
+from .errors import DataError, DataWarning
+from .ocv import OCVTable, check_ocv_values, make_ocv_table
 
 TEST_COLUMNS = ("time_s", "current_a", "voltage_v")
 OCV_COLUMNS = ("soc", "temperature_c", "ocv_v")
@@ -78,46 +80,100 @@ def _fmt(x: float) -> str:
     return format(float(x), ".17g")
 
 
-def read_csv_columns(path: Path, required: Sequence[str], optional: Sequence[str] = ()) -> dict[str, np.ndarray]:
-    """Read the named numeric columns of a comma-separated file with a header line.
+#: Field separators :func:`read_csv_columns` recognises in a header line (comma is the format's).
+_SEPARATORS = (",", ";", "\t")
 
-    Extra columns are ignored.  Raises :class:`DataError` naming the file,
-    column and line for a missing (or misspelt) header, a row with too few
-    fields, or a cell that is not a number.
+
+def _split_header(first: str, required: Sequence[str]) -> tuple[str, list[str]]:
+    """The separator and the header names (stripped, quotes removed) of a header line.
+
+    The comma of ``DATA_FORMAT.md`` is tried first; a semicolon or tab is used
+    only when it, and not the comma, yields the required column names
+    (European exports write ``time_s;current_a;voltage_v`` with decimal commas).
     """
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise DataError(f"{path}: file not found.") from None
+    def names(sep: str) -> list[str]:
+        return [h.strip().strip('"').strip("'").strip() for h in first.split(sep)]
+
+    best = ",", names(",")
+    for sep in _SEPARATORS:
+        cand = names(sep)
+        if all(c in cand for c in required):
+            return sep, cand
+        if sep == "," and any(c in cand for c in required):
+            return sep, cand
+    return best
+
+
+def _looks_like_header(header: Sequence[str], required: Sequence[str]) -> bool:
+    """Whether a header line is recognisably a CSV header for these columns (one name, or a near miss)."""
+    return any(c in header or difflib.get_close_matches(c, header, n=1, cutoff=0.6) for c in required)
+
+
+def read_csv_columns(path: Path, required: Sequence[str], optional: Sequence[str] = ()) -> dict[str, np.ndarray]:
+    """Read the named numeric columns of a delimited text file with a header line.
+
+    The file is decoded as UTF-8 (a byte-order mark is stripped) with a
+    cp1252 / Latin-1 fallback.  The separator is the comma of
+    ``DATA_FORMAT.md``; a header separated by semicolons (or tabs) is also
+    recognised, and then a decimal comma in a cell (``3,346``) is read as a
+    decimal point.  Extra columns are ignored.  Raises :class:`DataError`
+    naming the file, column and line for a missing (or misspelt) header, a
+    row whose number of fields differs from the header's (a decimal comma in
+    a comma-separated file, a stray separator), or a cell that is not a
+    number.  Errors quote at most a short, printable excerpt of a line, and
+    only of a file whose header names the expected columns.
+    """
+    text, _ = read_text(path, "CSV file")
     lines = text.splitlines()
     while lines and not lines[-1].strip():
         lines.pop()
     if not lines:
         raise DataError(f"{path}: file is empty; expected a header line {','.join(required)}.")
-    header = [h.strip() for h in lines[0].split(",")]
+    sep, header = _split_header(lines[0], required)
+    if not _looks_like_header(header, required):
+        raise DataError(
+            f"{path}, line 1: is not a CSV header naming the columns {', '.join(required)} (none of them, "
+            "nor a near miss, was found). Is it the right file? Its first line must be a header such as "
+            f"{','.join(required)}."
+        )
     for col in required:
         if col not in header:
             close = difflib.get_close_matches(col, header, n=1, cutoff=0.6)
-            hint = f" (found '{close[0]}': rename it to '{col}')" if close else ""
+            hint = f" (found {excerpt(close[0])}: rename it to '{col}')" if close else ""
             raise DataError(
                 f"{path}, line 1: required column '{col}' is missing{hint}. The header must contain "
-                f"{', '.join(required)}; it is: {lines[0].strip()!r}."
+                f"{', '.join(required)}; it is: {excerpt(lines[0].strip())}."
             )
     wanted = [c for c in (*required, *optional) if c in header]
     idx = {c: header.index(c) for c in wanted}
-    need = max(idx.values()) + 1
-    rows = [ln.split(",") for ln in lines[1:]]
-    if not rows:
+    body = lines[1:]
+    if not body:
         raise DataError(f"{path}: has a header but no data rows.")
-    for k, r in enumerate(rows):
-        if len(r) < need:
-            raise DataError(
-                f"{path}, line {k + 2}: has {len(r)} fields, expected at least {need} "
-                f"(header has {len(header)}). Fix or remove that line."
-            )
+    n_sep = len(header) - 1
+    counts = np.fromiter((ln.count(sep) for ln in body), dtype=np.int64, count=len(body))
+    for k in np.flatnonzero(counts != n_sep):
+        ln = body[k]
+        fields = ln.split(sep)
+        if len(fields) > len(header) and not any(f.strip() for f in fields[len(header):]):
+            continue  # trailing separators only
+        where = f"{path}, line {k + 2}"
+        if not ln.strip():
+            raise DataError(f"{where}: is empty inside the data; remove that line.")
+        decimal = (
+            " A decimal comma (write 3.346, not 3,346) or a stray separator would do this."
+            if sep == "," and len(fields) > len(header)
+            else ""
+        )
+        raise DataError(
+            f"{where}: has {len(fields)} fields, but the header has {len(header)} "
+            f"({excerpt(ln.strip())}).{decimal} Fix or remove that line."
+        )
+    rows = [ln.split(sep) for ln in body]
     out = {}
     for c, j in idx.items():
         cells = [r[j] for r in rows]
+        if sep != ",":
+            cells = [_decimal_comma(x) for x in cells]
         try:
             out[c] = np.array(cells, dtype=np.float64)
         except ValueError:
@@ -126,11 +182,16 @@ def read_csv_columns(path: Path, required: Sequence[str], optional: Sequence[str
                     float(cell)
                 except ValueError:
                     raise DataError(
-                        f"{path}, column '{c}', line {k + 2}: {cell.strip()!r} is not a number. "
+                        f"{path}, column '{c}', line {k + 2}: {excerpt(cell.strip())} is not a number. "
                         "Fix that cell (use '.' as decimal separator, no units in cells)."
                     ) from None
             raise  # pragma: no cover - numpy and float() disagree
     return out
+
+
+def _decimal_comma(cell: str) -> str:
+    """A cell of a semicolon/tab-separated file with its decimal comma made a point ('3,346' -> '3.346')."""
+    return cell.replace(",", ".") if cell.count(",") == 1 and "." not in cell else cell
 
 
 def read_ocv_csv(path: Path) -> OCVTable:
@@ -163,18 +224,24 @@ def read_ocv_csv(path: Path) -> OCVTable:
             f"{path}: no row for soc {grid[b]:g} at temperature {temps[a]:g} degC; every temperature "
             "must use the same SoC grid."
         )
+    if grid.size < 2:
+        raise DataError(f"{path}: the OCV table needs at least 2 SoC points, it has {grid.size}.")
+    lines = np.zeros(table.shape, dtype=np.int64)
+    lines[ti, zi] = np.arange(z.size) + 2
+    check_ocv_values(grid, temps, table, source=str(path), lines=lines)
     return make_ocv_table(grid, temps, table)
 
 
 def write_ocv_csv(table: OCVTable, path: Path) -> None:
+    """Write ``table`` as an ``ocv.csv`` (one row per SoC x temperature point), atomically."""
     s, t, v = (np.asarray(x) for x in (table.soc, table.temperature_c, table.ocv_v))
     lines = [",".join(OCV_COLUMNS)]
     for a, temp in enumerate(t):
         lines += [f"{_fmt(z)},{_fmt(temp)},{_fmt(v[a, b])}" for b, z in enumerate(s)]
-    path.write_text("\n".join(lines) + "\n")
+    atomic_write_text(path, "\n".join(lines) + "\n")
 
 
-def read_test_csv(path: Path, **scalars) -> Test:
+def read_test_csv(path: Path, *, _where: str | None = None, **scalars) -> Test:
     """Read one test CSV into a validated :class:`Test` (``scalars`` as for ``make_test``)."""
     cols = read_csv_columns(path, TEST_COLUMNS, optional=("temperature_c",))
     return make_test(
@@ -184,18 +251,20 @@ def read_test_csv(path: Path, **scalars) -> Test:
         measured_temperature_c=cols.get("temperature_c"),
         source=str(path),
         _csv_rows=True,
+        _where=_where,
         **scalars,
     )
 
 
 def write_test_csv(test: Test, path: Path) -> None:
+    """Write ``test`` as a test CSV (17 significant digits, so it reads back exactly), atomically."""
     cols = [test.time_s, test.current_a, test.voltage_v]
     names = list(TEST_COLUMNS)
     if test.measured_temperature_c is not None:
         cols.append(test.measured_temperature_c)
         names.append("temperature_c")
     body = "\n".join(",".join(_fmt(x) for x in row) for row in zip(*cols))
-    path.write_text(",".join(names) + "\n" + body + "\n")
+    atomic_write_text(path, ",".join(names) + "\n" + body + "\n")
 
 
 # --------------------------------------------------------------------------
@@ -208,11 +277,77 @@ def _require(entry: dict, key: str, where: str):
     return entry[key]
 
 
-def load_campaign(path: str | os.PathLike) -> Campaign:
+#: Above this capacity (Ah) with a peak current below :data:`_MAH_C_RATE` C, capacity_ah looks like mAh.
+_MAH_CAPACITY_AH = 100.0
+_MAH_C_RATE = 0.05
+
+
+def _number(entry: dict, key: str, where: str, default=None, *, ok, hint: str) -> float:
+    """A numeric manifest value (not a boolean, finite, ``ok(value)``), else a DataError naming it."""
+    if key not in entry:
+        if default is None:
+            raise DataError(f"{where}: required key '{key}' is missing. See DATA_FORMAT.md.")
+        return float(default)
+    val = entry[key]
+    shown = excerpt(json.dumps(val))
+    if isinstance(val, bool) or not isinstance(val, (int, float)):
+        kind = "a boolean" if isinstance(val, bool) else ("a string" if isinstance(val, str) else "not a number")
+        raise DataError(f"{where}: '{key}' is {shown}, {kind}; give {hint} (a JSON number, unquoted).")
+    fval = float(val)
+    if not np.isfinite(fval) or not ok(fval):
+        raise DataError(f"{where}: '{key}' = {shown} is invalid; give {hint}.")
+    return fval
+
+
+def _capacity_hint(x: float) -> str:
+    return "the cell's capacity in Ah, a positive number" + (" (it is in Ah, not mAh)" if x > _MAH_CAPACITY_AH else "")
+
+
+def _soc_hint(key: str):
+    def hint(entry: dict) -> str:
+        val = entry.get(key)
+        pct = isinstance(val, (int, float)) and not isinstance(val, bool) and 1.0 < val <= 100.0
+        return "a SoC fraction in [0, 1]" + (f" ({val:g} looks like a percentage: write {val / 100:g})" if pct else "")
+    return hint
+
+
+def _temperature_hint(entry: dict) -> str:
+    val = entry.get("temperature_c")
+    kelvin = isinstance(val, (int, float)) and not isinstance(val, bool) and 200.0 <= val < 400.0
+    return "the soak temperature in degrees Celsius" + (
+        f" ({val:g} looks like kelvin: write {val - 273.15:g})" if kelvin else "")
+
+
+def _inside(folder: Path, name, where: str, key: str, allow_outside: bool) -> Path:
+    """The file a manifest entry names, checked to lie inside the campaign folder after symlinks."""
+    if not isinstance(name, str) or not name.strip():
+        raise DataError(f"{where}: '{key}' must be a file name (a non-empty string), not {excerpt(json.dumps(name))}.")
+    path = folder / name
+    resolved = path.resolve()
+    root = folder.resolve()
+    if not allow_outside and not resolved.is_relative_to(root):
+        raise DataError(
+            f"{where}: '{key}' names {excerpt(name)}, which resolves to {excerpt(str(resolved), 120)}, outside "
+            f"the campaign folder {excerpt(str(root), 120)}. Every file a campaign names must lie inside its "
+            "folder: copy the file in and name it by a relative path, or allow files outside explicitly "
+            "(load_campaign(..., allow_outside=True), or --allow-outside on the command line)."
+        )
+    if not path.exists():
+        raise DataError(f"{where}: file {path} does not exist. Fix the '{key}' entry or add the file.")
+    if not resolved.is_file():
+        raise DataError(f"{where}: {path} is not a regular file. Fix the '{key}' entry.")
+    return path
+
+
+def load_campaign(path: str | os.PathLike, *, allow_outside: bool = False) -> Campaign:
     """Read a campaign folder (or its ``campaign.json``) into a :class:`Campaign`.
 
     Every test is validated (see :func:`~lpvjax.data.make_test`); a missing
-    file, unknown role or missing key is a :class:`DataError` that names it.
+    file, unknown role, missing or non-numeric key (booleans included), a
+    duplicated dataset entry or an implausible OCV table is a
+    :class:`DataError` that names it.  The files the manifest names must lie
+    inside the campaign folder after resolving symlinks (``..`` and absolute
+    paths that leave it are refused) unless ``allow_outside`` is True.
     """
     path = Path(path)
     folder = path.parent if path.suffix == ".json" else path
@@ -221,48 +356,64 @@ def load_campaign(path: str | os.PathLike) -> Campaign:
         raise DataError(
             f"{manifest}: not found. A campaign folder holds a campaign.json manifest (DATA_FORMAT.md)."
         )
+    text, _ = read_text(manifest, "manifest")
     try:
-        meta = json.loads(manifest.read_text())
+        meta = json.loads(text)
     except json.JSONDecodeError as e:
         raise DataError(f"{manifest}, line {e.lineno}: invalid JSON ({e.msg}).") from None
     if not isinstance(meta, dict):
         raise DataError(f"{manifest}: the manifest must be a JSON object.")
-    cap = _require(meta, "capacity_ah", str(manifest))
-    eta = meta.get("coulombic_efficiency", 1.0)
-    datasets = _require(meta, "datasets", str(manifest))
+    where_m = str(manifest)
+    cap = _number(meta, "capacity_ah", where_m, ok=lambda x: x > 0, hint=_capacity_hint(1.0))
+    eta = _number(meta, "coulombic_efficiency", where_m, 1.0, ok=lambda x: 0 < x <= MAX_COULOMBIC_EFFICIENCY,
+                  hint=f"a charging efficiency in (0, {MAX_COULOMBIC_EFFICIENCY:g}]")
+    datasets = _require(meta, "datasets", where_m)
     if not isinstance(datasets, list) or not datasets:
         raise DataError(f"{manifest}: 'datasets' must be a non-empty list of dataset entries.")
     ocv = None
     if meta.get("ocv"):
-        ocv_path = folder / meta["ocv"]
-        if not ocv_path.is_file():
-            raise DataError(f"{manifest}: 'ocv' names {meta['ocv']!r}, but {ocv_path} does not exist.")
+        ocv_path = _inside(folder, meta["ocv"], where_m, "ocv", allow_outside)
         ocv = read_ocv_csv(ocv_path)
-    tests = []
+    tests, seen = [], {}
     for k, d in enumerate(datasets):
         where = f"{manifest}, datasets[{k}]"
         if not isinstance(d, dict):
             raise DataError(f"{where}: each dataset entry must be a JSON object.")
         file = _require(d, "file", where)
+        csv = _inside(folder, file, where, "file", allow_outside)
         where = f"{where} ({file})"
+        real = csv.resolve()
+        if real in seen:
+            raise DataError(
+                f"{where}: names the same file as datasets[{seen[real]}]; the test would be counted twice. "
+                "Remove the duplicated entry."
+            )
+        seen[real] = k
         role = d.get("role", "fit")
         if role not in ROLES:
-            raise DataError(f"{where}: unknown role {role!r}; use one of {', '.join(ROLES)}.")
-        csv = folder / file
-        if not csv.is_file():
-            raise DataError(f"{where}: file {csv} does not exist. Fix the 'file' entry or add the file.")
-        extra = tuple((key, json.dumps(val)) for key, val in d.items() if key not in _DATASET_KEYS)
-        tests.append(
-            read_test_csv(
-                csv,
-                temperature_c=_require(d, "temperature_c", where),
-                initial_soc=_require(d, "initial_soc", where),
-                capacity_ah=d.get("capacity_ah", cap),
-                coulombic_efficiency=d.get("coulombic_efficiency", eta),
-                role=role,
-                extra=extra,
-            )
+            raise DataError(f"{where}: unknown role {excerpt(str(role))}; use one of {', '.join(ROLES)}.")
+        scalars = dict(
+            temperature_c=_number(d, "temperature_c", where, ok=lambda x: -100.0 < x < 200.0,
+                                  hint=_temperature_hint(d)),
+            initial_soc=_number(d, "initial_soc", where, ok=lambda x: 0.0 <= x <= 1.0, hint=_soc_hint("initial_soc")(d)),
+            capacity_ah=_number(d, "capacity_ah", where, cap, ok=lambda x: x > 0, hint=_capacity_hint(1.0)),
+            coulombic_efficiency=_number(d, "coulombic_efficiency", where, eta,
+                                         ok=lambda x: 0 < x <= MAX_COULOMBIC_EFFICIENCY,
+                                         hint=f"a charging efficiency in (0, {MAX_COULOMBIC_EFFICIENCY:g}]"),
         )
+        extra = tuple((key, json.dumps(val)) for key, val in d.items() if key not in _DATASET_KEYS)
+        test = read_test_csv(csv, role=role, extra=extra, _where=where, **scalars)
+        peak = float(np.max(np.abs(test.current_a)))
+        if test.capacity_ah > _MAH_CAPACITY_AH and peak < _MAH_C_RATE * test.capacity_ah:
+            own = "capacity_ah" in d
+            warnings.warn(
+                f"{where if own else where_m}: capacity_ah = {test.capacity_ah:g} Ah, but the peak current of "
+                f"{file} is {peak:.4g} A = {peak / test.capacity_ah:.2g}C; the capacity looks like mAh. Divide "
+                "it by 1000 if so.",
+                DataWarning,
+                stacklevel=2,
+            )
+        tests.append(test)
     known = ("cell", "capacity_ah", "coulombic_efficiency", "ocv", "source", "license", "datasets")
     return Campaign(
         cell=str(meta.get("cell", "")),
@@ -324,5 +475,5 @@ def save_campaign(campaign: Campaign, path: str | os.PathLike) -> Path:
         meta["ocv"] = "ocv.csv"
     meta.update({k: json.loads(v) for k, v in campaign.extra})
     meta["datasets"] = datasets
-    (folder / "campaign.json").write_text(json.dumps(meta, indent=1) + "\n")
+    atomic_write_text(folder / "campaign.json", json.dumps(meta, indent=1) + "\n")
     return folder

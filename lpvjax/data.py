@@ -29,6 +29,11 @@ ROLES: tuple[str, ...] = ("fit", "validate", "ocv-test")
 SOC_TOLERANCE = 0.02
 #: Terminal voltage bounds (V) accepted for a single cell.
 VOLTAGE_RANGE = (0.0, 5.0)
+#: Largest coulombic efficiency accepted; values in (1, 1.02] get a warning (measurement error).
+MAX_COULOMBIC_EFFICIENCY = 1.02
+#: A time step longer than GAP_FACTOR median periods and GAP_MIN_S seconds is a gap (warned about).
+GAP_FACTOR = 10.0
+GAP_MIN_S = 300.0
 
 
 class Test(eqx.Module):
@@ -145,8 +150,50 @@ def _validate_arrays(
         )
 
 
-def _check_plausibility(test: Test) -> None:
-    """Warn (with the evidence) when current looks like mA or has the wrong sign."""
+def _check_gaps(test: Test, csv_rows: bool) -> None:
+    """Warn about gaps in time (longer than GAP_FACTOR median periods and GAP_MIN_S) and say how they are treated."""
+    t = test.time_s
+    dt = np.diff(t)
+    med = float(np.median(dt))
+    limit = max(GAP_FACTOR * med, GAP_MIN_S)
+    gaps = np.flatnonzero(dt > limit)
+    if not gaps.size:
+        return
+    k = int(gaps[0])  # the gap lies between samples k and k+1
+    longest = float(dt[gaps].max())
+    i = float(test.current_a[k])
+    lost = abs(i) * dt[k] / 3600.0
+    charge = (f" The current before the gap is {i:.4g} A, so {lost:.4g} Ah are counted over it: if the cell rested "
+              "during the gap, set that sample's current to 0." if abs(i) > 1e-3 * test.capacity_ah else "")
+    warnings.warn(
+        f"{_where(test.source, 'time_s', k + 1, csv_rows=csv_rows)}: a gap of {dt[k]:.6g} s after "
+        f"t = {t[k]:.6g} s (the median period is {med:.4g} s; {gaps.size} gap(s) longer than {limit:.4g} s, the "
+        f"longest {longest:.6g} s). lpvjax treats a gap as the sample before it held over the gap (zero-order "
+        f"hold: current {i:.4g} A, voltage {test.voltage_v[k]:.6g} V) in coulomb counting and resampling, so the "
+        f"voltage relaxation inside it is not seen.{charge} If the cell did something else during the gap, split "
+        "the test there into two datasets.",
+        DataWarning,
+        stacklevel=4,
+    )
+
+
+def _check_time_units(test: Test, csv_rows: bool) -> None:
+    """Warn when time_s looks like hours or minutes (a very short test sampled very fast)."""
+    med = float(np.median(np.diff(test.time_s)))
+    if med < 0.05 and test.duration_s < 1000.0 and test.n_samples > 100:
+        warnings.warn(
+            f"{test.source}: time_s spans only {test.duration_s:.4g} s with a median step of {med:.3g} s "
+            f"({test.n_samples} samples); the column looks like hours (or minutes), not seconds. Multiply it by "
+            "3600 (or 60) if so.",
+            DataWarning,
+            stacklevel=4,
+        )
+
+
+def _check_plausibility(test: Test, csv_rows: bool = False) -> None:
+    """Warn (with the evidence) when current looks like mA or has the wrong sign, time like hours, or has gaps."""
+    _check_time_units(test, csv_rows)
+    _check_gaps(test, csv_rows)
     i, v = test.current_a, test.voltage_v
     peak = float(np.max(np.abs(i)))
     c_rate = peak / test.capacity_ah
@@ -189,6 +236,7 @@ def make_test(
     source: str = "<array>",
     extra: tuple[tuple[str, str], ...] = (),
     _csv_rows: bool = False,
+    _where: str | None = None,
 ) -> Test:
     """Build a validated :class:`Test` from arrays (notebook entry point).
 
@@ -196,27 +244,43 @@ def make_test(
     discharge), ``voltage_v`` (V), ``temperature_c`` (degC), ``capacity_ah``
     (Ah).  Raises :class:`~lpvjax.errors.DataError` naming the sample on
     non-finite values, non-increasing time, voltage outside (0, 5) V, bad
-    scalars, or SoC leaving [-0.02, 1.02] during coulomb counting; warns
-    when current looks like mA or has the opposite sign convention.
+    scalars (booleans are not numbers), or SoC leaving [-0.02, 1.02] during
+    coulomb counting; warns (:class:`~lpvjax.errors.DataWarning`) when current
+    looks like mA or has the opposite sign convention, when time looks like
+    hours, on gaps in time (see :func:`_check_gaps`: a gap is held by the
+    sample before it), and on a coulombic efficiency in (1, 1.02] (accepted:
+    measurement error; above 1.02 it is an error).  ``_where`` (private)
+    names the scalars' origin, e.g. the manifest entry, in their messages.
     """
     t = np.asarray(time_s, dtype=np.float64)
     i = np.asarray(current_a, dtype=np.float64)
     v = np.asarray(voltage_v, dtype=np.float64)
     tm = None if measured_temperature_c is None else np.asarray(measured_temperature_c, np.float64)
+    where = _where or source
     if role not in ROLES:
-        raise DataError(f"{source}: unknown role {role!r}; use one of {', '.join(ROLES)}.")
+        raise DataError(f"{where}: unknown role {role!r}; use one of {', '.join(ROLES)}.")
     for name, val, ok, hint in (
         ("capacity_ah", capacity_ah, lambda x: x > 0, "a positive capacity in Ah"),
         ("initial_soc", initial_soc, lambda x: 0.0 <= x <= 1.0, "a fraction in [0, 1]"),
-        ("coulombic_efficiency", coulombic_efficiency, lambda x: 0.0 < x <= 1.0, "in (0, 1]"),
+        ("coulombic_efficiency", coulombic_efficiency, lambda x: 0.0 < x <= MAX_COULOMBIC_EFFICIENCY,
+         f"in (0, {MAX_COULOMBIC_EFFICIENCY:g}]"),
         ("temperature_c", temperature_c, lambda x: -100.0 < x < 200.0, "degrees Celsius"),
     ):
+        if isinstance(val, (bool, np.bool_)):
+            raise DataError(f"{where}: {name} = {val!r} is a boolean, not a number; give {hint}.")
         try:
             fval = float(val)
         except (TypeError, ValueError):
-            raise DataError(f"{source}: {name} = {val!r} is not a number; give {hint}.") from None
+            raise DataError(f"{where}: {name} = {val!r} is not a number; give {hint}.") from None
         if not np.isfinite(fval) or not ok(fval):
-            raise DataError(f"{source}: {name} = {val!r} is invalid; give {hint}.")
+            raise DataError(f"{where}: {name} = {val!r} is invalid; give {hint}.")
+    if float(coulombic_efficiency) > 1.0:
+        warnings.warn(
+            f"{where}: coulombic_efficiency = {float(coulombic_efficiency):g} is above 1 (more charge stored than "
+            "put in); accepted as measurement error, but check it (it is usually 0.98..1).",
+            DataWarning,
+            stacklevel=2,
+        )
     _validate_arrays(t, i, v, tm, source, _csv_rows)
     test = Test(
         time_s=t,
@@ -231,7 +295,7 @@ def make_test(
         source=source,
         extra=tuple(extra),
     )
-    _check_plausibility(test)
+    _check_plausibility(test, _csv_rows)
     soc(test, _csv_rows=_csv_rows)  # raises if SoC leaves the allowed range
     return test
 
@@ -262,11 +326,17 @@ def soc(test: Test, *, check: bool = True, _csv_rows: bool = False) -> np.ndarra
             where = _where(test.source, "current_a", k, csv_rows=_csv_rows)
             c_rate = float(np.max(np.abs(i))) / test.capacity_ah
             hint = f" (peak current is {c_rate:.0f}C: it looks like mA)" if c_rate > 50 else ""
+            med = float(np.median(np.diff(test.time_s)))
+            cause = ("The capacity, the initial SoC or the current sign (positive on discharge) is likely "
+                     f"wrong{hint}.")
+            if med >= 100.0:  # 1 Hz data logged in ms: a 10 h test looks like 10 000 h
+                cause = (f"time_s looks like milliseconds: its median step is {med:.4g} s and the test lasts "
+                         f"{test.duration_s / 3600:.4g} h. Divide time_s by 1000 if so; otherwise the capacity, "
+                         f"the initial SoC or the current sign is likely wrong{hint}.")
             raise DataError(
                 f"{where}: coulomb-counted SoC reaches {z[k]:.4f} at t = {test.time_s[k]:g} s, "
                 f"outside [{lo:g}, {hi:g}] (initial_soc {test.initial_soc:g}, capacity "
-                f"{test.capacity_ah:g} Ah). The capacity, the initial SoC or the current sign "
-                f"(positive on discharge) is likely wrong{hint}."
+                f"{test.capacity_ah:g} Ah). {cause}"
             )
     return z
 

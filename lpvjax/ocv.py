@@ -92,6 +92,88 @@ def make_ocv_table(soc_grid, temperature_c, ocv_v) -> OCVTable:
     return OCVTable(jnp.asarray(s), jnp.asarray(t), jnp.asarray(v))
 
 
+#: OCV (V) bounds accepted for a single cell; above 100 the table is taken to be in mV.
+OCV_RANGE = (0.0, 5.0)
+#: Largest fall of OCV (V) between neighbouring SoC points tolerated in measured tables.
+OCV_DIP_TOLERANCE_V = 0.005
+
+
+def check_ocv_values(
+    soc_grid: np.ndarray,
+    temperature_c: np.ndarray,
+    ocv_v: np.ndarray,
+    *,
+    source: str = "OCV table",
+    lines: np.ndarray | None = None,
+) -> None:
+    """Sanity checks of an OCV table (V) on SoC ``soc_grid`` x ``temperature_c`` (degC).
+
+    Raises :class:`~lpvjax.errors.DataError` naming the source, the line
+    (``lines[t, z]``, the CSV line of each value, when given), the value and
+    the fix, for
+
+    - values outside (0, 5) V, with a hint "looks like mV" above 100;
+    - a single-point outlier: a value beyond both of its SoC neighbours by more
+      than the tolerance (a typo, a dropped digit);
+    - OCV falling with SoC by more than :data:`OCV_DIP_TOLERANCE_V` (5 mV)
+      between neighbouring points (measured tables may dip by a few mV), with a
+      hint when the whole curve falls (SoC reversed: depth of discharge).
+    """
+    v = np.asarray(ocv_v, np.float64)
+    z = np.asarray(soc_grid, np.float64)
+    temps = np.asarray(temperature_c, np.float64)
+
+    def at(a: int, b: int) -> str:
+        if lines is not None:
+            return f"{source}, column 'ocv_v', line {int(lines[a, b])}"
+        return f"{source}, soc {z[b]:g} at {temps[a]:g} degC"
+
+    lo, hi = OCV_RANGE
+    if np.nanmax(v) > 100.0:
+        a, b = np.unravel_index(int(np.nanargmax(v)), v.shape)
+        raise DataError(
+            f"{at(a, b)}: OCV {v[a, b]:g} V is far above any single cell's; the table looks like mV. "
+            "Divide ocv_v by 1000 (the column is in volts)."
+        )
+    bad = np.argwhere((v <= lo) | (v >= hi))
+    if bad.size:
+        a, b = bad[0]
+        raise DataError(
+            f"{at(a, b)}: OCV {v[a, b]:g} V is outside ({lo:g}, {hi:g}) V for a single cell "
+            f"({len(bad)} such values). Check that the column is the cell's OCV in volts."
+        )
+    tol = OCV_DIP_TOLERANCE_V
+    for a in range(v.shape[0]):
+        row = v[a]
+        if row.size >= 3:
+            nb_lo = np.minimum(row[:-2], row[2:])
+            nb_hi = np.maximum(row[:-2], row[2:])
+            dev = np.maximum(nb_lo - row[1:-1], row[1:-1] - nb_hi)
+            k = int(np.argmax(dev))
+            if dev[k] > tol:
+                b = k + 1
+                side = "below" if row[b] < nb_lo[k] else "above"
+                raise DataError(
+                    f"{at(a, b)}: OCV {row[b]:.6g} V at soc {z[b]:g}, {temps[a]:g} degC is {1e3 * dev[k]:.0f} mV "
+                    f"{side} both neighbouring points ({row[b - 1]:.6g} and {row[b + 1]:.6g} V): a single-point "
+                    "outlier. Fix that value (a typo or a dropped digit?)."
+                )
+        drops = -np.diff(row)
+        if drops.size and drops.max() > tol:
+            b = int(np.argmax(drops > tol))
+            if np.count_nonzero(drops > 0) > drops.size / 2:
+                raise DataError(
+                    f"{at(a, b + 1)}: OCV at {temps[a]:g} degC falls with SoC ({row[0]:.4g} V at soc {z[0]:g}, "
+                    f"{row[-1]:.4g} V at soc {z[-1]:g}); it must rise from empty to full. Is the soc column "
+                    "depth of discharge (use 1 - DoD) or reversed?"
+                )
+            raise DataError(
+                f"{at(a, b + 1)}: OCV falls by {1e3 * drops[b]:.1f} mV from {row[b]:.6g} V at soc {z[b]:g} to "
+                f"{row[b + 1]:.6g} V at soc {z[b + 1]:g} ({temps[a]:g} degC); OCV must rise with SoC (dips up "
+                f"to {1e3 * tol:g} mV are tolerated in measured tables). Fix or smooth those points."
+            )
+
+
 def _segment(grid: Array, x: Array) -> tuple[Array, Array]:
     """Index of the grid segment holding x (end segments extended) and weight in it."""
     k = jnp.clip(jnp.searchsorted(grid, x, side="right") - 1, 0, grid.shape[0] - 2)
