@@ -1,14 +1,20 @@
 """Command line: ``lpvjax demo | fit | validate | simulate | diagnose | plot``.
 
 Exit codes scripts can rely on: 0 success, 1 a fit or computation failed,
-2 bad input (a file, column, option or value that must be fixed).  Errors
-print one message without a traceback unless ``--debug`` is given.
+2 bad input (a file, column, option or value that must be fixed), 130
+interrupted (Ctrl-C).  Errors print one message without a traceback unless
+``--debug`` is given.  Output paths (``-o``, ``--figures``) are checked before
+any work starts, and every file is written atomically (a temporary file
+renamed over the target), so a failed or interrupted run never leaves a
+half-written file.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 import sys
 import time
 import traceback
@@ -17,7 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+from ._io import atomic_write_text
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
 def _say(msg: str) -> None:
@@ -25,12 +33,97 @@ def _say(msg: str) -> None:
 
 
 def _knots(text: str) -> list[float]:
+    """``--soc-knots`` as strictly increasing SoC fractions inside (0, 1); anything else is a usage error."""
+    usage = "give comma-separated SoC fractions inside (0, 1), increasing, e.g. 0.1,0.2,0.5,0.9"
+    parts = [x.strip() for x in text.split(",") if x.strip()]
+    if not parts:
+        raise argparse.ArgumentTypeError(f"{text!r} holds no knot; {usage}")
     try:
-        return [float(x) for x in text.split(",") if x.strip()]
+        knots = [float(x) for x in parts]
     except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"--soc-knots {text!r}: give comma-separated SoC fractions, e.g. 0.1,0.2,0.5,0.9"
-        ) from None
+        raise argparse.ArgumentTypeError(f"{text!r} is not a list of numbers; {usage}") from None
+    if not all(np.isfinite(knots)):
+        raise argparse.ArgumentTypeError(f"{text!r} holds a value that is not finite; {usage}")
+    if any(k <= 0 or k >= 1 for k in knots):
+        pct = all(1 < k < 100 for k in knots)
+        hint = f" ({text} looks like percentages: write {','.join(f'{k / 100:g}' for k in knots)})" if pct else ""
+        raise argparse.ArgumentTypeError(f"{text!r}: every knot must lie strictly inside (0, 1){hint}; {usage}")
+    if any(b <= a for a, b in zip(knots, knots[1:])):
+        raise argparse.ArgumentTypeError(f"{text!r} is not strictly increasing; {usage}")
+    return knots
+
+
+def _at_least(low: int):
+    """argparse type: an integer >= ``low``."""
+    def parse(text: str) -> int:
+        try:
+            val = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if val < low:
+            raise argparse.ArgumentTypeError(f"{val} must be at least {low}")
+        return val
+    parse.__name__ = "integer"
+    return parse
+
+
+def _positive_float(text: str) -> float:
+    try:
+        val = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (np.isfinite(val) and val > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a positive number")
+    return val
+
+
+# --------------------------------------------------------------------------
+# output paths: checked before any work
+
+
+def _writable_folder(folder: Path, option: str, what: str) -> None:
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise _bad_input(f"{option} {what}: folder {folder} is not writable; choose another place.")
+
+
+def _bad_input(msg: str):
+    from .errors import LpvjaxError
+
+    return LpvjaxError(msg)
+
+
+def check_output_file(path: str | os.PathLike, option: str = "-o") -> Path:
+    """An output *file* path: its folder must exist and be writable, and it must not be a folder."""
+    path = Path(path)
+    if path.is_dir():
+        raise _bad_input(f"{option} {path}: is a folder; give a file name (e.g. {path / 'model.json'}).")
+    parent = path.parent
+    if not parent.exists():
+        raise _bad_input(f"{option} {path}: folder {parent} does not exist; create it first (mkdir -p {parent}).")
+    if not parent.is_dir():
+        raise _bad_input(f"{option} {path}: {parent} is not a folder.")
+    _writable_folder(parent, option, str(path))
+    if path.exists() and not os.access(path, os.W_OK):
+        raise _bad_input(f"{option} {path}: the file is read-only; choose another name or make it writable.")
+    return path
+
+
+def check_output_folder(path: str | os.PathLike, option: str = "-o") -> Path:
+    """An output *folder* path: an existing writable folder, or creatable (its nearest existing parent
+    is a writable folder); an existing file is refused."""
+    path = Path(path)
+    if path.exists():
+        if not path.is_dir():
+            raise _bad_input(f"{option} {path}: is an existing file, but a folder is expected; give a folder name.")
+        _writable_folder(path, option, str(path))
+        return path
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise _bad_input(f"{option} {path}: {parent} is a file, so the folder cannot be created there.")
+    _writable_folder(parent, option, str(path))
+    return path
 
 
 def _print_table(rows: list[list[str]], header: list[str], file=None) -> None:
@@ -64,45 +157,92 @@ def _print_fit(fit) -> None:
     _print_table(rows, ["T/degC", "order", "tau_k/s", "R0(50%) dis/chg mOhm", "fit RMS/mV"])
 
 
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C, with a message saying what was kept (printed as one line; exit code 130)."""
+
+
+def _fit_context(campaign, temperature: float | None, e: Exception) -> str:
+    """An identification error with the temperature and the files it concerns, unless it names them."""
+    msg = str(e)
+    if temperature is None:
+        return msg
+    files = [Path(t.source).name for t in campaign.select(role="fit", temperature_c=temperature)]
+    if any(f in msg for f in files):
+        return msg
+    return f"at {temperature:g} degC ({', '.join(files)}): {msg}"
+
+
 def cmd_fit(args) -> int:
     from .campaign import load_campaign
+    from .errors import LpvjaxError
     from .pipeline import fit_campaign
     from .serialization import save_model
 
-    campaign = load_campaign(args.campaign)
+    out = check_output_file(args.output)
+    campaign = load_campaign(args.campaign, allow_outside=args.allow_outside)
     t0 = time.perf_counter()
-    fit = fit_campaign(
-        campaign,
-        order=args.order,
-        max_order=args.max_order,
-        soc_knots=args.soc_knots,
-        block_rows=args.block_rows,
-        method=args.method,
-        period_s=args.period,
-        order_rule=args.order_rule,
-        progress=_say,
-        stabilise=args.stabilise,
-    )
+    current: list[float | None] = [None]
+
+    def progress(msg: str) -> None:
+        m = re.match(r"identifying (\S+) degC", msg)
+        if m:
+            try:
+                current[0] = float(m.group(1))
+            except ValueError:
+                current[0] = None
+        _say(msg)
+
+    try:
+        fit = fit_campaign(
+            campaign,
+            order=args.order,
+            max_order=args.max_order,
+            soc_knots=args.soc_knots,
+            block_rows=args.block_rows,
+            method=args.method,
+            period_s=args.period,
+            order_rule=args.order_rule,
+            progress=progress,
+            stabilise=args.stabilise,
+        )
+    except LpvjaxError as e:
+        msg = _fit_context(campaign, current[0], e)
+        try:
+            err = type(e)(msg)
+        except Exception:  # noqa: BLE001 - a subclass with another signature: keep the base type
+            err = LpvjaxError(msg)
+        raise err from e
     _print_fit(fit)
+
+    def metadata(kind: str, status: str | None) -> dict:
+        return {
+            "kind": kind,
+            "refinement_status": status,
+            "cell": campaign.cell,
+            "capacity_ah": campaign.capacity_ah,
+            "campaign": str(args.campaign),
+            "order": fit.order,
+            "order_votes": [list(v) for v in fit.order_votes],
+            "singular_values": {f"{r.model.temperature_c:g}": np.asarray(r.model.singular_values).tolist()
+                                for r in fit.isothermal},
+            "fit_rms_mv": {f"{r.model.temperature_c:g}": r.rms_mv.tolist() for r in fit.isothermal},
+            "notes": [n for r in fit.isothermal for n in r.model.notes],
+        }
+
     model, kind, status = fit.model, "subspace", None
     if args.refine:
-        model, kind, status = _refine_step(fit.model, campaign, args.max_steps)
-    meta = {
-        "kind": kind,
-        "refinement_status": status,
-        "cell": campaign.cell,
-        "capacity_ah": campaign.capacity_ah,
-        "campaign": str(args.campaign),
-        "order": fit.order,
-        "order_votes": [list(v) for v in fit.order_votes],
-        "singular_values": {f"{r.model.temperature_c:g}": np.asarray(r.model.singular_values).tolist() for r in fit.isothermal},
-        "fit_rms_mv": {f"{r.model.temperature_c:g}": r.rms_mv.tolist() for r in fit.isothermal},
-        "notes": [n for r in fit.isothermal for n in r.model.notes],
-    }
-    save_model(model, args.output, meta)
-    _say(f"identified {len(fit.isothermal)} temperatures in {time.perf_counter() - t0:.1f} s; wrote {args.output}")
+        # the subspace model is kept on disk first: an interrupted or crashed refinement does not lose it
+        save_model(fit.model, out, metadata("subspace", "not finished: refinement was running or interrupted"))
+        _say(f"wrote the subspace model to {out}; it is replaced by the refined one when refinement ends")
+        try:
+            model, kind, status = _refine_step(fit.model, campaign, args.max_steps)
+        except KeyboardInterrupt:
+            save_model(fit.model, out, metadata("subspace", "interrupted"))
+            raise Interrupted(f"interrupted during refinement; {out} holds the unrefined subspace model") from None
+    save_model(model, out, metadata(kind, status))
+    _say(f"identified {len(fit.isothermal)} temperatures in {time.perf_counter() - t0:.1f} s; wrote {out}")
     if status is not None and status.startswith(("failed", "no-improvement")):
-        _say(f"lpvjax fit: refinement {status}; {args.output} holds the unrefined subspace model")
+        _say(f"lpvjax fit: refinement {status}; {out} holds the unrefined subspace model")
         return EXIT_FAILED
     return EXIT_OK
 
@@ -138,22 +278,54 @@ def _progress_line(step: int, cost: float) -> None:
     print(f"\r  step {step:3d}  cost {cost:.6g}", end=end, file=sys.stderr, flush=True)
 
 
+def _warn_capacity(meta: dict, campaign, model_path) -> None:
+    """Warn when the model file records another capacity than the campaign's (it may be another cell)."""
+    cap = meta.get("capacity_ah")
+    if isinstance(cap, (int, float)) and not isinstance(cap, bool) and campaign.capacity_ah > 0:
+        if abs(float(cap) - campaign.capacity_ah) > 0.05 * campaign.capacity_ah:
+            from .errors import DataWarning
+
+            warnings.warn(
+                f"{model_path} was fitted with capacity {float(cap):g} Ah, but {campaign.path}/campaign.json says "
+                f"{campaign.capacity_ah:g} Ah; is it the same cell? (Refit the model for this campaign if not.)",
+                DataWarning,
+                stacklevel=2,
+            )
+
+
+#: Why a score can be null in ``validate --json``.
+_SCORE_REASONS = {
+    "rms_mv": "the simulated voltage is not finite (NaN or inf)",
+    "rms_mv_soc_5_95": "no sample of the test has SoC in 5..95 %, or the simulated voltage is not finite",
+}
+
+
 def cmd_validate(args) -> int:
     from .campaign import load_campaign
     from .pipeline import validate_campaign
-    from .serialization import load_model
+    from .serialization import json_safe, load_model
 
-    model, _ = load_model(args.model)
-    campaign = load_campaign(args.campaign)
+    model, meta = load_model(args.model)
+    campaign = load_campaign(args.campaign, allow_outside=args.allow_outside)
+    _warn_capacity(meta, campaign, args.model)
     _say(f"simulating {sum(t.role in ('fit', 'validate') for t in campaign.tests)} fit/validate tests ...")
     scores = validate_campaign(model, campaign, extrapolate=args.extrapolate)
     if args.json:
-        print(json.dumps({"tests": [s.as_dict() for s in scores]}, indent=1))
+        doc = json_safe({"tests": [s.as_dict() for s in scores]}, _SCORE_REASONS)
+        print(json.dumps(doc, indent=1, allow_nan=False))
     else:
+        def mv(x: float) -> str:
+            return f"{x:.2f}" if np.isfinite(x) else "-"
+
         _print_table(
-            [[s.file, s.role, f"{s.temperature_c:g}", f"{s.rms_mv:.2f}", f"{s.rms_mv_soc_5_95:.2f}"] for s in scores],
+            [[s.file, s.role, f"{s.temperature_c:g}", mv(s.rms_mv), mv(s.rms_mv_soc_5_95)] for s in scores],
             ["file", "role", "T/degC", "RMS/mV", "RMS 5-95% SoC/mV"],
         )
+    bad = [s.file for s in scores if not np.isfinite(s.rms_mv)]
+    if bad:
+        _say(f"lpvjax validate: failed: the simulated voltage of {', '.join(bad)} is not finite; the model does "
+             "not describe these tests (refit it, or check the model file).")
+        return EXIT_FAILED
     return EXIT_OK
 
 
@@ -163,8 +335,10 @@ def cmd_plot(args) -> int:
     from .pipeline import validate_campaign
     from .serialization import load_model
 
-    model, _ = load_model(args.model)
-    campaign = load_campaign(args.campaign)
+    check_output_folder(args.output)
+    model, meta = load_model(args.model)
+    campaign = load_campaign(args.campaign, allow_outside=args.allow_outside)
+    _warn_capacity(meta, campaign, args.model)
     temps = [t for t in campaign.temperatures if model.temperature_range[0] <= t <= model.temperature_range[1]]
     _say(f"drawing figures for {len(temps)} temperatures into {args.output}/ ...")
     figures = {"time_constants": plots.time_constants(model), "rms": plots.rms_table_figure(validate_campaign(model, campaign))}
@@ -220,7 +394,7 @@ def _read_profile(args):
     ocv_path = Path(args.ocv)
     capacity, eta = args.capacity, args.coulombic_efficiency
     if ocv_path.is_dir() or ocv_path.suffix == ".json":  # a campaign: its OCV table, capacity and efficiency
-        camp = load_campaign(ocv_path)
+        camp = load_campaign(ocv_path, allow_outside=args.allow_outside)
         if camp.ocv is None:
             raise LpvjaxError(f"{ocv_path}: campaign has no OCV table ('ocv' in campaign.json); give --ocv ocv.csv.")
         ocv = camp.ocv
@@ -261,7 +435,7 @@ def _write_simulation(path: Path, test, sim, measured: bool, measured_temperatur
         cols["temperature_c"] = sim.temperature_c
     body = "\n".join(",".join(format(float(x), ".10g") for x in row) for row in zip(*cols.values()))
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(",".join(cols) + "\n" + body + "\n")
+    atomic_write_text(path, ",".join(cols) + "\n" + body + "\n")
 
 
 def cmd_simulate(args) -> int:
@@ -271,7 +445,7 @@ def cmd_simulate(args) -> int:
     from .serialization import load_model
     from .simulate import simulate
 
-    model, _ = load_model(args.model)
+    model, meta = load_model(args.model)
     src = Path(args.source)
     is_campaign = src.is_dir() or src.suffix == ".json"
     if not is_campaign and not src.is_file():
@@ -282,7 +456,8 @@ def cmd_simulate(args) -> int:
                                 ("--coulombic-efficiency", args.coulombic_efficiency)) if v is not None]
         if given:
             raise LpvjaxError(f"{', '.join(given)}: only for a profile CSV; a campaign's tests carry their own.")
-        campaign = load_campaign(src)
+        campaign = load_campaign(src, allow_outside=args.allow_outside)
+        _warn_capacity(meta, campaign, args.model)
         ocv = campaign_ocv(campaign)
         runs = [(t, True) for t in _pick_tests(campaign, args.test)]
     else:
@@ -295,6 +470,8 @@ def cmd_simulate(args) -> int:
         raise LpvjaxError(f"{src}: has no measured voltage_v to compare with, so give -o out.csv for the simulation.")
     if out is not None and len(runs) > 1 and out.suffix == ".csv":
         raise LpvjaxError(f"-o {out}: {len(runs)} tests give one CSV each; name a folder, or pick one with --test.")
+    if out is not None:
+        (check_output_folder if len(runs) > 1 or out.is_dir() else check_output_file)(out)
     targets = [None] * len(runs) if out is None else [
         out / _test_name(t) if len(runs) > 1 or out.is_dir() else out for t, _ in runs]
     for (test, _), path in zip(runs, targets):
@@ -305,6 +482,11 @@ def cmd_simulate(args) -> int:
         _say(f"simulating {_test_name(test)} ({test.n_samples} samples, {test.temperature_c:g} degC) ...")
         sim = simulate(model, test, ocv, use_measured_temperature=args.use_measured_temperature,
                        extrapolate=args.extrapolate)
+        nonfinite = np.flatnonzero(~np.isfinite(np.asarray(sim.voltage_v)))
+        if nonfinite.size:
+            _say(f"lpvjax simulate: failed: the simulated voltage of {_test_name(test)} is not finite from sample "
+                 f"{int(nonfinite[0])} on ({nonfinite.size} samples); nothing written for it. Check the model file.")
+            return EXIT_FAILED
         if path is not None:
             _write_simulation(path, test, sim, measured, args.use_measured_temperature)
             _say(f"wrote {path}")
@@ -346,12 +528,16 @@ def cmd_diagnose(args) -> int:
     from .diagnose import diagnose, find_effects
     from .errors import LpvjaxError
     from .pipeline import campaign_ocv
-    from .serialization import load_model, save_model
+    from .serialization import json_safe, load_model, save_model
 
     if args.output and not args.repair:
         raise LpvjaxError("-o/--output writes the repaired model; add --repair (or drop -o).")
+    if args.output:
+        check_output_file(args.output)
+    if args.figures:
+        check_output_folder(args.figures, "--figures")
     model, meta = load_model(args.model)
-    campaign = load_campaign(args.campaign)
+    campaign = load_campaign(args.campaign, allow_outside=args.allow_outside)
     _check_model_matches(meta, campaign, args.model)
     ocv = campaign_ocv(campaign)
     tests = [t for t in campaign.tests if t.role in ("fit", "validate")]
@@ -394,7 +580,7 @@ def cmd_diagnose(args) -> int:
         out = {"effects": effects, "diagnoses": [d.to_dict() for d in diagnoses]}
         if stopped is not None:
             out["stopped"] = stopped
-        print(json.dumps(out, indent=1, default=_json_default))
+        print(json.dumps(json_safe(out), indent=1, default=_json_default, allow_nan=False))
     else:
         print(report)
     return EXIT_OK
@@ -461,7 +647,7 @@ def cmd_demo(args) -> int:
     from .serialization import save_model
     from .synthetic import write_campaign
 
-    out = Path(args.output)
+    out = check_output_folder(args.output)
     stages: list[tuple[str, float]] = []
     t_start = t0 = time.perf_counter()
     twin: dict = {}
@@ -542,8 +728,14 @@ def cmd_demo(args) -> int:
 
 
 EXIT_CODES = ("exit codes: 0 success, 1 a fit or computation failed, 2 bad input (a file,\n"
-              "column, option or value to fix). Errors print one line; --debug shows the\n"
-              "traceback.")
+              "column, option or value to fix), 130 interrupted (Ctrl-C). Errors print one\n"
+              "line; --debug shows the traceback.")
+
+
+def _allow_outside(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--allow-outside", action="store_true",
+                        help="let campaign.json name data or OCV files outside the campaign folder "
+                             "(refused by default)")
 
 
 def _epilog(*examples: str) -> str:
@@ -585,8 +777,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("-o", "--output", metavar="FOLDER", default="lpvjax-demo",
                    help="folder for the campaign, models and figures (default lpvjax-demo)")
     d.add_argument("--seed", type=int, default=0, help="seed of the synthetic campaign (default 0)")
-    d.add_argument("--order", type=int, default=None, help="fix the model order (default: from singular values)")
-    d.add_argument("--max-steps", type=int, default=100, help="Levenberg-Marquardt step budget of the refinement")
+    d.add_argument("--order", type=_at_least(1), default=None, help="fix the model order (default: from singular values)")
+    d.add_argument("--max-steps", type=_at_least(1), default=100, help="Levenberg-Marquardt step budget of the refinement")
     d.add_argument("--no-diagnosis", action="store_true", help="skip the discrepancy workflow stage")
     d.set_defaults(func=cmd_demo)
 
@@ -603,19 +795,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     f.add_argument("campaign", help="campaign folder (with campaign.json)")
     g = f.add_mutually_exclusive_group()
-    g.add_argument("--order", type=int, help="model order (number of RC branches)")
-    g.add_argument("--max-order", type=int, default=6, help="largest order the singular values may choose (default 6)")
-    f.add_argument("--soc-knots", type=_knots, default=None, help="comma-separated SoC knots (default: every 10%%)")
+    g.add_argument("--order", type=_at_least(1), help="model order (number of RC branches)")
+    g.add_argument("--max-order", type=_at_least(1), default=6,
+                   help="largest order the singular values may choose (default 6)")
+    f.add_argument("--soc-knots", type=_knots, default=None,
+                   help="comma-separated SoC knots, fractions in (0, 1) (default: every 10%%)")
     f.add_argument("--order-rule", choices=("noise-floor", "gap", "threshold"), default="noise-floor",
                    help="how --max-order picks the order from the singular values (default noise-floor)")
-    f.add_argument("--period", type=float, default=1.0, help="identification sampling period in s (default 1)")
-    f.add_argument("--block-rows", type=int, default=40, help="subspace block rows i (default 40)")
+    f.add_argument("--period", type=_positive_float, default=1.0, help="identification sampling period in s (default 1)")
+    f.add_argument("--block-rows", type=_at_least(1), default=40, help="subspace block rows i (default 40)")
     f.add_argument("--method", choices=("n4sid", "moesp"), default="n4sid", help="subspace method (default n4sid)")
     f.add_argument("--stabilise", action="store_true",
                    help="move eigenvalues outside (0, 1) inside and refit B, D (data with SoC drift)")
     f.add_argument("--refine", action="store_true", help="refine all temperatures jointly after identification")
-    f.add_argument("--max-steps", type=int, default=100, help="Levenberg-Marquardt step budget for --refine")
-    f.add_argument("-o", "--output", metavar="MODEL_JSON", required=True, help="model file to write (JSON)")
+    f.add_argument("--max-steps", type=_at_least(1), default=100, help="Levenberg-Marquardt step budget for --refine")
+    f.add_argument("-o", "--output", metavar="MODEL_JSON", required=True,
+                   help="model file to write (JSON); with --refine it holds the subspace model while refinement runs")
+    _allow_outside(f)
     f.set_defaults(func=cmd_fit)
 
     v = command(
@@ -631,6 +827,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--json", action="store_true", help="print JSON instead of a table")
     v.add_argument("--extrapolate", action="store_true",
                    help="allow temperatures and SoC outside the model's identified range")
+    _allow_outside(v)
     v.set_defaults(func=cmd_validate)
 
     s = command(
@@ -667,8 +864,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="OCV table (ocv.csv), or a campaign folder to take its OCV table and capacity")
     pg.add_argument("--temperature", type=float, metavar="DEGC", help="temperature of the profile (degC)")
     pg.add_argument("--initial-soc", type=float, metavar="Z", help="SoC at the first sample (fraction, 0..1)")
-    pg.add_argument("--capacity", type=float, metavar="AH", help="capacity for coulomb counting (Ah)")
+    pg.add_argument("--capacity", type=_positive_float, metavar="AH", help="capacity for coulomb counting (Ah)")
     pg.add_argument("--coulombic-efficiency", type=float, metavar="ETA", help="charging efficiency (default 1, or the campaign's)")
+    _allow_outside(s)
     s.set_defaults(func=cmd_simulate)
 
     dg = command(
@@ -693,11 +891,12 @@ def build_parser() -> argparse.ArgumentParser:
     dg.add_argument("--repair", action="store_true", help="add the named effects and refit (diagnose -> repair loop)")
     dg.add_argument("-o", "--output", metavar="MODEL_JSON", help="with --repair: write the repaired model here")
     dg.add_argument("--json", action="store_true", help="print JSON instead of the text report")
-    dg.add_argument("--rounds", type=int, default=3, help="with --repair: at most this many effects (default 3)")
+    dg.add_argument("--rounds", type=_at_least(1), default=3, help="with --repair: at most this many effects (default 3)")
     dg.add_argument("--candidates", type=_names, default=None, metavar="A,B",
                     help="comma-separated effects to score (default: all of the library)")
-    dg.add_argument("--max-steps", type=int, default=60, help="Levenberg-Marquardt steps of each joint refit")
+    dg.add_argument("--max-steps", type=_at_least(1), default=60, help="Levenberg-Marquardt steps of each joint refit")
     dg.add_argument("--figures", metavar="FOLDER", help="write the discrepancy and before/after figures here")
+    _allow_outside(dg)
     dg.set_defaults(func=cmd_diagnose)
 
     pl = command(
@@ -710,13 +909,29 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("model", help="model file written by lpvjax fit")
     pl.add_argument("campaign", help="campaign folder")
     pl.add_argument("-o", "--output", metavar="FOLDER", default="figures", help="folder for the PNG files (default figures)")
+    _allow_outside(pl)
     pl.set_defaults(func=cmd_plot)
     return p
 
 
+def _attach_negative_values(argv: list[str]) -> list[str]:
+    """``--soc-knots -0.2,0.7`` -> ``--soc-knots=-0.2,0.7``: argparse would take the value for an option
+    (it is refused with a clear message by the knots check instead of a parse error)."""
+    out, k = [], 0
+    while k < len(argv):
+        a = argv[k]
+        if a == "--soc-knots" and k + 1 < len(argv) and re.match(r"^-[\d.]", argv[k + 1]):
+            out.append(f"{a}={argv[k + 1]}")
+            k += 2
+            continue
+        out.append(a)
+        k += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_attach_negative_values(list(sys.argv[1:] if argv is None else argv)))
     from .errors import LpvjaxError
 
     try:
@@ -725,6 +940,11 @@ def main(argv: list[str] | None = None) -> int:
             if not args.debug:  # one line per warning, without the source line
                 warnings.showwarning = lambda msg, cat, *a, **k: _say(f"lpvjax: warning: {msg}")
             return int(args.func(args))
+    except KeyboardInterrupt as e:
+        if args.debug:
+            traceback.print_exc()
+        _say(f"lpvjax {args.command}: {e if isinstance(e, Interrupted) else 'interrupted'} (Ctrl-C)")
+        return EXIT_INTERRUPTED
     except (LpvjaxError, FileNotFoundError) as e:
         if args.debug:
             traceback.print_exc()

@@ -165,7 +165,50 @@ def fit_campaign(
         common = order
     iso = tuple(results[t] for t in temps)
     model = from_isothermal([r.model for r in iso])
+    check_temperature_labels(model, campaign)
     return CampaignFit(model, iso, int(common), votes)
+
+
+#: R0 rising with temperature by more than this factor between neighbouring temperatures is suspicious.
+R0_RISE_FACTOR = 1.5
+
+
+def check_temperature_labels(model: LPVModel, campaign: Campaign | None = None, *, soc: float = 0.5) -> None:
+    """Warn (:class:`~lpvjax.errors.DataWarning`) where R0 at ``soc`` rises with temperature.
+
+    Series resistance falls as a cell warms; R0 (the mean of charge and
+    discharge) growing by more than :data:`R0_RISE_FACTOR` from one fitted
+    temperature to the next warmer one suggests swapped ``temperature_c``
+    labels in campaign.json (or a bad test).  The warning names the two
+    temperatures and their fit tests.  Identification is not changed.
+    """
+    import warnings
+
+    from .errors import DataWarning
+
+    temps = np.asarray(model.temperatures_c, np.float64)
+    knots = np.asarray(model.knots, np.float64)
+    basis = np.concatenate([[1.0], np.maximum(soc - knots, 0.0)])
+    r0 = np.asarray(model.r0_coef, np.float64) @ basis  # (n_T, 2)
+    r0 = r0.mean(axis=1)
+    for a in range(temps.size - 1):
+        lo, hi = r0[a], r0[a + 1]
+        if lo > 0 and hi > 0 and hi > R0_RISE_FACTOR * lo:
+            def files(t: float) -> str:
+                if campaign is None:
+                    return ""
+                names = [x.source.rsplit("/", 1)[-1] for x in campaign.select(role="fit", temperature_c=t)]
+                return f" ({', '.join(names)})" if names else ""
+
+            where = f"{campaign.path}/campaign.json" if campaign is not None and campaign.path else "the campaign"
+            warnings.warn(
+                f"R0 at {soc:.0%} SoC rises from {1e3 * lo:.4g} mOhm at {temps[a]:g} degC{files(temps[a])} to "
+                f"{1e3 * hi:.4g} mOhm at {temps[a + 1]:g} degC{files(temps[a + 1])}, {hi / lo:.2g} times; a cell's "
+                f"resistance falls as it warms. Check the temperature_c labels of those tests in {where} "
+                "(swapped?) and the tests themselves.",
+                DataWarning,
+                stacklevel=3,
+            )
 
 
 class TestScore(eqx.Module):

@@ -35,6 +35,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.ticker import LogFormatter
 
+from ._io import atomic_open
 from .errors import LpvjaxError
 from .isothermal import (
     DIRECTIONS,
@@ -766,7 +767,8 @@ def save_all(figures: Mapping[str, Figure], folder: str | os.PathLike, *, dpi: i
     """Write each figure as ``<folder>/<name>.png`` (``dpi``, default 120); returns the paths.
 
     The folder is created if needed.  Names must be plain file names
-    (letters, digits, ``_ . -``; a trailing ``.png`` is not repeated).
+    (letters, digits, ``_ . -``; a trailing ``.png`` is not repeated).  Each
+    file is written atomically (a failed write keeps an existing figure).
     """
     if not isinstance(figures, Mapping):
         raise LpvjaxError("save_all: figures must be a dict {name: Figure}.")
@@ -780,6 +782,7 @@ def save_all(figures: Mapping[str, Figure], folder: str | os.PathLike, *, dpi: i
     paths = []
     for name, fig in figures.items():
         path = out / (name if name.lower().endswith(".png") else f"{name}.png")
-        fig.savefig(path, dpi=dpi, format="png")
+        with atomic_open(path, "wb") as fh:  # a temporary .png renamed over the target: no half-written figure
+            fig.savefig(fh, dpi=dpi, format="png")
         paths.append(path)
     return paths

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .errors import ExcitationError
+from .errors import DataError, ExcitationError
 
 
 def spline_basis(z: ArrayLike, knots: ArrayLike) -> Float[Array, "... s"]:
@@ -59,14 +59,14 @@ def channel_names(knots: Sequence[float]) -> list[str]:
 
 
 def validate_knots(knots: ArrayLike) -> np.ndarray:
-    """Knots as a strictly increasing float64 array inside (0, 1); errors say how to fix."""
+    """Knots as a strictly increasing float64 array inside (0, 1); a :class:`DataError` says how to fix."""
     k = np.atleast_1d(np.asarray(knots, np.float64))
     if k.ndim != 1:
-        raise ValueError(f"soc_knots must be a 1-D sequence, got shape {k.shape}.")
+        raise DataError(f"soc_knots must be a 1-D sequence, got shape {k.shape}.")
     if not np.all(np.isfinite(k)) or np.any((k <= 0) | (k >= 1)):
-        raise ValueError(f"soc_knots {k.tolist()} must lie strictly inside (0, 1) (SoC as a fraction).")
+        raise DataError(f"soc_knots {k.tolist()} must lie strictly inside (0, 1) (SoC as a fraction).")
     if np.any(np.diff(k) <= 0):
-        raise ValueError(f"soc_knots {k.tolist()} must be strictly increasing.")
+        raise DataError(f"soc_knots {k.tolist()} must be strictly increasing.")
     return k
 
 
