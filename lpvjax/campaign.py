@@ -22,7 +22,7 @@ import equinox as eqx
 import numpy as np
 
 from .data import MAX_COULOMBIC_EFFICIENCY, ROLES, Test, make_test
-from ._io import atomic_write_text, excerpt, read_text
+from ._io import EXCERPT_CHARS, atomic_write_text, excerpt, read_text
 from .errors import DataError, DataWarning
 from .ocv import OCVTable, check_ocv_values, make_ocv_table
 
@@ -282,6 +282,12 @@ _MAH_CAPACITY_AH = 100.0
 _MAH_C_RATE = 0.05
 
 
+def _json_excerpt(val) -> str:
+    """A manifest value as short JSON text (JSON escapes control and non-ASCII characters)."""
+    text = json.dumps(val)
+    return text if len(text) <= EXCERPT_CHARS else text[:EXCERPT_CHARS] + "..."
+
+
 def _number(entry: dict, key: str, where: str, default=None, *, ok, hint: str) -> float:
     """A numeric manifest value (not a boolean, finite, ``ok(value)``), else a DataError naming it."""
     if key not in entry:
@@ -289,7 +295,7 @@ def _number(entry: dict, key: str, where: str, default=None, *, ok, hint: str) -
             raise DataError(f"{where}: required key '{key}' is missing. See DATA_FORMAT.md.")
         return float(default)
     val = entry[key]
-    shown = excerpt(json.dumps(val))
+    shown = _json_excerpt(val)
     if isinstance(val, bool) or not isinstance(val, (int, float)):
         kind = "a boolean" if isinstance(val, bool) else ("a string" if isinstance(val, str) else "not a number")
         raise DataError(f"{where}: '{key}' is {shown}, {kind}; give {hint} (a JSON number, unquoted).")
@@ -321,7 +327,7 @@ def _temperature_hint(entry: dict) -> str:
 def _inside(folder: Path, name, where: str, key: str, allow_outside: bool) -> Path:
     """The file a manifest entry names, checked to lie inside the campaign folder after symlinks."""
     if not isinstance(name, str) or not name.strip():
-        raise DataError(f"{where}: '{key}' must be a file name (a non-empty string), not {excerpt(json.dumps(name))}.")
+        raise DataError(f"{where}: '{key}' must be a file name (a non-empty string), not {_json_excerpt(name)}.")
     path = folder / name
     resolved = path.resolve()
     root = folder.resolve()

@@ -96,6 +96,8 @@ def make_ocv_table(soc_grid, temperature_c, ocv_v) -> OCVTable:
 OCV_RANGE = (0.0, 5.0)
 #: Largest fall of OCV (V) between neighbouring SoC points tolerated in measured tables.
 OCV_DIP_TOLERANCE_V = 0.005
+#: A value beyond both of its SoC neighbours by more than this (V) is called a single-point outlier.
+OCV_OUTLIER_V = 0.05
 
 
 def check_ocv_values(
@@ -114,7 +116,7 @@ def check_ocv_values(
 
     - values outside (0, 5) V, with a hint "looks like mV" above 100;
     - a single-point outlier: a value beyond both of its SoC neighbours by more
-      than the tolerance (a typo, a dropped digit);
+      than :data:`OCV_OUTLIER_V` (50 mV; a typo, a dropped digit);
     - OCV falling with SoC by more than :data:`OCV_DIP_TOLERANCE_V` (5 mV)
       between neighbouring points (measured tables may dip by a few mV), with a
       hint when the whole curve falls (SoC reversed: depth of discharge).
@@ -150,7 +152,7 @@ def check_ocv_values(
             nb_hi = np.maximum(row[:-2], row[2:])
             dev = np.maximum(nb_lo - row[1:-1], row[1:-1] - nb_hi)
             k = int(np.argmax(dev))
-            if dev[k] > tol:
+            if dev[k] > OCV_OUTLIER_V:
                 b = k + 1
                 side = "below" if row[b] < nb_lo[k] else "above"
                 raise DataError(

@@ -248,10 +248,12 @@ def _check_values(path: Path, arrays: dict[str, np.ndarray], interp: str, soc_ra
         in_range = coef @ basis_range.T  # (..., z): values over the identified SoC range
         if log_interp and np.any(at_nodes <= 0):
             idx = tuple(int(x) for x in np.argwhere(at_nodes <= 0)[0])
+            branch = f"branch {idx[1]}, " if field == "r_coef" else ""
             raise ModelFileError(
                 f"{path}: field 'model.{field}'{list(idx[:-1])}: {names[field]} is {at_nodes[idx]:.4g} ohm at SoC "
-                f"node {nodes[idx[-1]]:g} ({temps[idx[0]]:g} degC); Arrhenius interpolation over temperature needs "
-                "every resistance positive at every node. The file is damaged or was edited: refit the model."
+                f"node {nodes[idx[-1]]:g} ({branch}{temps[idx[0]]:g} degC, {('charge', 'discharge')[idx[-2]]}); "
+                "Arrhenius interpolation over temperature needs every resistance positive at every node. The file "
+                "is damaged or was edited: refit the model."
             )
         nonpos = in_range <= 0
         if field == "r0_coef" and np.any(nonpos):
