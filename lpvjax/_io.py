@@ -118,6 +118,11 @@ def excerpt(text: str, limit: int = EXCERPT_CHARS) -> str:
     return out[:-1] + "..." + out[-1] if cut else out
 
 
+def clip(text: str, limit: int = EXCERPT_CHARS) -> str:
+    """``text`` cut to ``limit`` characters (``...`` marks the cut), e.g. a ``repr`` for a message."""
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
 #: Encodings tried in order for text files (BOM stripped by utf-8-sig); Latin-1 decodes any byte.
 _FALLBACKS = ("cp1252", "latin-1")
 
@@ -149,6 +154,8 @@ def read_text(path: Path, what: str = "file") -> tuple[str, str]:
         return raw.decode("utf-8-sig"), "utf-8"
     except UnicodeDecodeError as e:
         first_error = e
+    if raw.startswith(b"\xef\xbb\xbf"):  # a UTF-8 byte-order mark on text that is not UTF-8 after all
+        raw = raw[3:]
     for enc in _FALLBACKS:
         try:
             return raw.decode(enc), enc

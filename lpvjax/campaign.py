@@ -124,7 +124,8 @@ def read_csv_columns(path: Path, required: Sequence[str], optional: Sequence[str
     only of a file whose header names the expected columns.
     """
     text, _ = read_text(path, "CSV file")
-    lines = text.splitlines()
+    # lines end at \n, \r\n or \r only (str.splitlines would also split at \x0c, \x85, ... and miscount lines)
+    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
     while lines and not lines[-1].strip():
         lines.pop()
     if not lines:
@@ -299,7 +300,10 @@ def _number(entry: dict, key: str, where: str, default=None, *, ok, hint: str) -
     if isinstance(val, bool) or not isinstance(val, (int, float)):
         kind = "a boolean" if isinstance(val, bool) else ("a string" if isinstance(val, str) else "not a number")
         raise DataError(f"{where}: '{key}' is {shown}, {kind}; give {hint} (a JSON number, unquoted).")
-    fval = float(val)
+    try:
+        fval = float(val)
+    except OverflowError:
+        fval = float("inf")
     if not np.isfinite(fval) or not ok(fval):
         raise DataError(f"{where}: '{key}' = {shown} is invalid; give {hint}.")
     return fval
@@ -328,9 +332,15 @@ def _inside(folder: Path, name, where: str, key: str, allow_outside: bool) -> Pa
     """The file a manifest entry names, checked to lie inside the campaign folder after symlinks."""
     if not isinstance(name, str) or not name.strip():
         raise DataError(f"{where}: '{key}' must be a file name (a non-empty string), not {_json_excerpt(name)}.")
+    if "\x00" in name:
+        raise DataError(f"{where}: '{key}' {_json_excerpt(name)} holds a NUL character; give a plain file name.")
     path = folder / name
-    resolved = path.resolve()
-    root = folder.resolve()
+    try:
+        resolved = path.resolve()
+        root = folder.resolve()
+        exists, regular = path.exists(), resolved.is_file()
+    except (OSError, RuntimeError) as e:  # too long a name, a symlink loop ...
+        raise DataError(f"{where}: '{key}' {_json_excerpt(name)} cannot be used as a file name ({e.strerror or e}).") from None
     if not allow_outside and not resolved.is_relative_to(root):
         raise DataError(
             f"{where}: '{key}' names {excerpt(name)}, which resolves to {excerpt(str(resolved), 120)}, outside "
@@ -338,9 +348,9 @@ def _inside(folder: Path, name, where: str, key: str, allow_outside: bool) -> Pa
             "folder: copy the file in and name it by a relative path, or allow files outside explicitly "
             "(load_campaign(..., allow_outside=True), or --allow-outside on the command line)."
         )
-    if not path.exists():
+    if not exists:
         raise DataError(f"{where}: file {path} does not exist. Fix the '{key}' entry or add the file.")
-    if not resolved.is_file():
+    if not regular:
         raise DataError(f"{where}: {path} is not a regular file. Fix the '{key}' entry.")
     return path
 
@@ -367,6 +377,8 @@ def load_campaign(path: str | os.PathLike, *, allow_outside: bool = False) -> Ca
         meta = json.loads(text)
     except json.JSONDecodeError as e:
         raise DataError(f"{manifest}, line {e.lineno}: invalid JSON ({e.msg}).") from None
+    except RecursionError:
+        raise DataError(f"{manifest}: JSON nested too deeply to be a campaign manifest.") from None
     if not isinstance(meta, dict):
         raise DataError(f"{manifest}: the manifest must be a JSON object.")
     where_m = str(manifest)

@@ -27,7 +27,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from ._io import atomic_write_text, read_text
+from ._io import atomic_write_text, clip, read_text
 from .effects import EFFECTS, ExtendedModel, split_model
 from .errors import DataWarning, LpvjaxError
 from .model import INTERPOLATIONS, LPVModel, node_matrix
@@ -107,9 +107,9 @@ def _load_effects(path: Path, entries, model: LPVModel):
     out = []
     for k, entry in enumerate(entries):
         name = entry.get("name") if isinstance(entry, dict) else None
-        if name not in EFFECTS:
+        if not isinstance(name, str) or name not in EFFECTS:
             raise ModelFileError(
-                f"{path}: model.effects[{k}] names effect {name!r}, which this lpvjax does not know; known: "
+                f"{path}: model.effects[{k}] names effect {clip(repr(name), 40)}, which this lpvjax does not know; known: "
                 f"{', '.join(EFFECTS)}."
             )
         cls = EFFECTS[name]
@@ -126,11 +126,17 @@ def _load_effects(path: Path, entries, model: LPVModel):
             if f.metadata.get("static"):
                 kwargs[f.name] = tuple(v) if isinstance(v, list) else v
                 continue
-            a = np.asarray(v, np.float64)
+            try:
+                a = np.asarray(v, np.float64)
+            except (TypeError, ValueError, OverflowError):
+                raise ModelFileError(f"{path}: model.effects[{k}] ({name}).{f.name} is not a numeric array.") from None
             if not np.all(np.isfinite(a)):
                 raise ModelFileError(f"{path}: model.effects[{k}] ({name}).{f.name} holds NaN or inf.")
             kwargs[f.name] = jnp.asarray(a)
-        eff = cls(**kwargs)
+        try:
+            eff = cls(**kwargs)
+        except (TypeError, ValueError) as e:
+            raise ModelFileError(f"{path}: model.effects[{k}] ({name}) cannot be built: {str(e)[:120]}") from None
         ref = cls.starts(model)[0]
         for f in fields:
             if not f.metadata.get("static") and np.shape(getattr(eff, f.name)) != np.shape(getattr(ref, f.name)):
@@ -167,11 +173,13 @@ def load_model(path: str | os.PathLike) -> tuple[LPVModel | ExtendedModel, dict[
         doc = json.loads(text)
     except json.JSONDecodeError as e:
         raise ModelFileError(f"{path}, line {e.lineno}: not a JSON model file ({e.msg}).") from None
+    except RecursionError:
+        raise ModelFileError(f"{path}: JSON nested too deeply to be a model file.") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise ModelFileError(f"{path}: not an lpvjax model file (no \"format\": \"{FORMAT}\").")
     if doc.get("version") != VERSION:
         raise ModelFileError(
-            f"{path}: model file version {doc.get('version')!r}, but this lpvjax reads version {VERSION}. "
+            f"{path}: model file version {clip(repr(doc.get('version')), 20)}, but this lpvjax reads version {VERSION}. "
             "Refit the model with this version, or use the lpvjax version that wrote it."
         )
     body = doc.get("model")
@@ -183,10 +191,13 @@ def load_model(path: str | os.PathLike) -> tuple[LPVModel | ExtendedModel, dict[
             raise ModelFileError(f"{path}: field 'model.{f}' is missing; the file is incomplete or damaged.")
         try:
             arrays[f] = np.asarray(body[f], np.float64)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise ModelFileError(f"{path}: field 'model.{f}' is not a numeric array.") from None
         if not np.all(np.isfinite(arrays[f])):
             raise ModelFileError(f"{path}: field 'model.{f}' holds NaN or inf.")
+    for f in ("temperatures_c", "knots"):
+        if arrays[f].ndim != 1 or arrays[f].size < (1 if f == "temperatures_c" else 0):
+            raise ModelFileError(f"{path}: field 'model.{f}' must be a list of numbers, got shape {arrays[f].shape}.")
     nt, s = arrays["temperatures_c"].shape[0], arrays["knots"].shape[0]
     n = arrays["log_tau"].shape[1] if arrays["log_tau"].ndim == 2 else -1
     expect = {"log_tau": (nt, n), "r_coef": (nt, n, 2, s + 1), "r0_coef": (nt, 2, s + 1)}
@@ -208,7 +219,10 @@ def load_model(path: str | os.PathLike) -> tuple[LPVModel | ExtendedModel, dict[
     model = LPVModel(*(jnp.asarray(arrays[f]) for f in _FIELDS), str(interp), (float(rng[0]), float(rng[1])))
     if "effects" in body:
         model = _load_effects(path, body["effects"], model)
-    return model, dict(doc.get("metadata") or {})
+    meta = doc.get("metadata") or {}
+    if not isinstance(meta, dict):
+        raise ModelFileError(f"{path}: field 'metadata' must be a JSON object.")
+    return model, dict(meta)
 
 
 def _check_values(path: Path, arrays: dict[str, np.ndarray], interp: str, soc_range: tuple[float, float]) -> None:
