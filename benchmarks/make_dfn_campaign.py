@@ -34,18 +34,25 @@ def main(argv=None) -> int:
                     help=f"'paper' or a comma-separated list of {sorted(PROTOCOLS)} (default paper)")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--dt", type=float, default=1.0, help="sampling period (s)")
+    ap.add_argument("--start-soc", type=float, default=None,
+                    help="SoC the step/pulse/HPPC tests start at (default 0.9; an NMC cell charged at 0.9 "
+                         "meets its 4.2 V cut-off at once)")
     args = ap.parse_args(argv)
     temps = tuple(float(t) for t in args.temperatures.split(","))
     if args.protocol == "paper":
         protocols = paper_protocol(temps)
     else:
         protocols = tuple(Protocol(k.strip(), temps) for k in args.protocol.split(","))
+    if args.start_soc is not None:
+        protocols = tuple(
+            Protocol(p.kind, p.temperatures_c, p.role, {**p.options, "start_soc": args.start_soc}
+                     if p.kind != "drive" else p.options, p.cold_c_rate, p.cold_below_c) for p in protocols)
     t0 = time.time()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         path = write_physics_campaign(
             args.out, parameter_set=args.cell, protocols=protocols, variant=args.variant, model=args.model,
-            seed=args.seed, dt_s=args.dt, progress=lambda m: print(f"{time.time() - t0:7.1f} s  {m}", file=sys.stderr),
+            seed=args.seed, dt_s=args.dt, initial_soc=0.9 if args.start_soc is None else args.start_soc, progress=lambda m: print(f"{time.time() - t0:7.1f} s  {m}", file=sys.stderr),
         )
     print(f"wrote {path} in {time.time() - t0:.0f} s", file=sys.stderr)
     return 0

@@ -9,9 +9,10 @@ campaign folder (``DATA_FORMAT.md``).
   step profile, 90 -> 10 % SoC, role ``fit``), ``"pulse"`` (2-3 C pulses,
   90 -> 50 %, role ``validate``), ``"hppc"`` (HPPC pulse pairs every 10 %
   SoC) and ``"drive"`` (a drive-cycle current from a synthetic speed trace).
-- **Cycler behaviour**: a test stops at the voltage cut-off, as a cycler
-  does; its dataset entry then says so (``"end"``, with the time and the
-  coulomb-counted SoC).
+- **Cycler behaviour**: a test stops at the lower voltage cut-off, as a
+  cycler does, and its dataset entry says so (``"end"``: reason, time,
+  voltage); a charge step that meets the upper cut-off ends there and the
+  cell rests for the rest of that step (``"upper_limit"`` counts them).
 - **OCV as a lab measures it**: a C/50 discharge from the top cut-off to the
   bottom one and a C/50 charge back, at ``ocv_temperatures`` only (25 degC
   by default); the table is their average against coulomb-counted SoC and
@@ -179,11 +180,14 @@ class _Cell:
         self.pybamm = pybamm
 
     def run(self, current_a: np.ndarray, dt_s: float, initial_soc: float, *, initial_hysteresis: float | None = None):
-        """Terminal voltage (V) at each sample, the current held over each sample.
+        """Terminal voltage (V) at each sample, the current held over each sample, as a cycler runs it.
 
-        Returns ``(voltage_v, n_done, termination)``: ``n_done`` samples were
-        simulated (fewer than ``current_a.size`` when a voltage cut-off ended
-        the test) and ``termination`` is ``None`` or the event's name.
+        A charge step that reaches the upper cut-off ends there and the cell
+        rests for the rest of that step (a cycler's step limit); reaching the
+        lower cut-off ends the test.  Returns ``(voltage_v, current_a,
+        termination, limited_steps)``: the arrays as run (shorter than the
+        profile when the test ended early), ``termination`` ``None`` or the
+        event that ended the test, and how many charge steps the upper limit cut.
         """
         pybamm = self.pybamm
         pv = self.pv.copy()
@@ -193,27 +197,44 @@ class _Cell:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             sim.build(initial_soc=float(initial_soc))
-        edges = np.flatnonzero(np.diff(current_a)) + 1
-        starts = np.concatenate([[0], edges])
-        ends = np.concatenate([edges, [current_a.size]])
-        v = np.empty(current_a.size)
-        sol = None
-        for a, b in zip(starts, ends):
+        cur = np.asarray(current_a, np.float64).copy()
+        v = np.empty(cur.size)
+        sol, a, limited = None, 0, 0
+        while a < cur.size:
+            b = a + 1
+            while b < cur.size and cur[b] == cur[a]:
+                b += 1
             n = int(b - a)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                sol = sim.step(n * dt_s, t_eval=np.linspace(0.0, n * dt_s, n + 1),
-                               inputs={"Current function [A]": float(current_a[a])}, save=False,
-                               starting_solution=sol)
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    new = sim.step(n * dt_s, t_eval=np.linspace(0.0, n * dt_s, n + 1),
+                                   inputs={"Current function [A]": float(cur[a])}, save=False,
+                                   starting_solution=sol)
+            except pybamm.SolverError as e:  # a cut-off already violated as the step starts
+                if "Events" not in str(e) or sol is None:
+                    raise
+                if cur[a] < 0:  # charge at the upper limit: the cycler skips to rest
+                    cur[a:b] = 0.0
+                    limited += 1
+                    continue
+                return v[:a], cur[:a], "event at the start of a step: " + str(e).split(" are ")[0], limited
+            sol = new
             seg = sol.sub_solutions[-1] if getattr(sol, "sub_solutions", None) else sol
             ts = seg.t - seg.t[0]
             vs = np.asarray(seg["Voltage [V]"].entries)
             k = np.arange(n) * dt_s
-            got = k <= ts[-1] + 1e-9
-            v[a:a + int(got.sum())] = np.interp(k[got], ts, vs)
+            got = int(np.count_nonzero(k <= ts[-1] + 1e-9))
+            v[a:a + got] = np.interp(k[:got], ts, vs)
             if str(sol.termination).startswith("event"):
-                return v[: a + int(got.sum())], a + int(got.sum()), str(sol.termination)
-        return v, current_a.size, None
+                if cur[a] < 0 and got < n:  # upper limit during a charge step: rest for the rest of it
+                    cur[a + got:b] = 0.0
+                    limited += 1
+                    a += got
+                    continue
+                return v[: a + got], cur[: a + got], str(sol.termination), limited
+            a = b
+        return v, cur, None, limited
 
 
 def _ocv_test(cell: _Cell, dt_s: float, c_rate: float = 1.0 / 50.0):
@@ -331,18 +352,23 @@ def make_physics_campaign(
             ps = _seed(seed, code, t, 0)
             time_s, current = _profile(p.kind, cell(t).nominal_ah, ps, dt_s, opts)
             say(f"{p.kind} test at {t:g} degC ({time_s.size} samples) ...")
-            v, n, term = cell(t).run(current, dt_s, initial_soc,
-                                     initial_hysteresis=1.0 if variant == "hysteresis" else None)
+            z0 = float(opts.get("start_soc", initial_soc))
+            v, current, term, limited = cell(t).run(current, dt_s, z0,
+                                                    initial_hysteresis=1.0 if variant == "hysteresis" else None)
             rng = np.random.default_rng(_seed(seed, code, t, 1))
-            time_s, current = time_s[:n], current[:n]
+            n = current.size
+            time_s = time_s[:n]
             v_rec = v + voltage_noise_v * rng.standard_normal(n)
             i_rec = current + current_noise_a * rng.standard_normal(n)
             extra = [("profile", json.dumps(p.kind))]
+            if limited:
+                extra.append(("upper_limit", json.dumps(
+                    f"{limited} charge step(s) reached the {cell(t).v_max:g} V limit and rested for the rest of the step")))
             if term is not None:
                 extra.append(("end", json.dumps({"reason": f"voltage cut-off ({term})", "time_s": float(time_s[-1]),
                                                  "voltage_v": float(v[-1])})))
             tests.append(make_test(
-                time_s, i_rec, v_rec, temperature_c=float(t), initial_soc=initial_soc, capacity_ah=capacity,
+                time_s, i_rec, v_rec, temperature_c=float(t), initial_soc=z0, capacity_ah=capacity,
                 role=role, source=f"{p.kind}_{t:g}C.csv".replace("-", "m"), extra=tuple(extra),
             ))
     meta = {"generator": "lpvjax.synthetic.dfn.make_physics_campaign", "parameter_set": parameter_set,
