@@ -15,7 +15,7 @@ import difflib
 import json
 import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import equinox as eqx
@@ -109,7 +109,21 @@ def _looks_like_header(header: Sequence[str], required: Sequence[str]) -> bool:
     return any(c in header or difflib.get_close_matches(c, header, n=1, cutoff=0.6) for c in required)
 
 
-def read_csv_columns(path: Path, required: Sequence[str], optional: Sequence[str] = ()) -> dict[str, np.ndarray]:
+#: Characters of text parsed per block when reading a CSV (bounds the text held in memory at once).
+_BLOCK_CHARS = 1 << 22
+#: Files larger than this (bytes) report their reading progress (when a progress callback is given).
+PROGRESS_BYTES = 20 * 2**20
+#: Text encodings tried in order (UTF-8 with an optional byte-order mark first).
+_ENCODINGS = ("utf-8-sig", "cp1252", "latin-1")
+
+
+def read_csv_columns(
+    path: Path,
+    required: Sequence[str],
+    optional: Sequence[str] = (),
+    *,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, np.ndarray]:
     """Read the named numeric columns of a delimited text file with a header line.
 
     The file is decoded as UTF-8 (a byte-order mark is stripped) with a
@@ -119,74 +133,163 @@ def read_csv_columns(path: Path, required: Sequence[str], optional: Sequence[str
     decimal point.  Extra columns are ignored.  Raises :class:`DataError`
     naming the file, column and line for a missing (or misspelt) header, a
     row whose number of fields differs from the header's (a decimal comma in
-    a comma-separated file, a stray separator), or a cell that is not a
-    number.  Errors quote at most a short, printable excerpt of a line, and
-    only of a file whose header names the expected columns.
+    a comma-separated file, a stray separator), a blank line inside the data,
+    or a cell that is not a number.  Errors quote at most a short, printable
+    excerpt of a line, and only of a file whose header names the expected
+    columns.
+
+    The file is parsed in blocks of about 4 MB of text, so memory stays near
+    the size of the columns read (8 bytes per number) rather than many times
+    the file; ``progress(message)``, when given, hears about files larger
+    than :data:`PROGRESS_BYTES` every tenth of the file.
     """
-    text, _ = read_text(path, "CSV file")
-    # lines end at \n, \r\n or \r only (str.splitlines would also split at \x0c, \x85, ... and miscount lines)
-    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
-    while lines and not lines[-1].strip():
-        lines.pop()
-    if not lines:
-        raise DataError(f"{path}: file is empty; expected a header line {','.join(required)}.")
-    sep, header = _split_header(lines[0], required)
-    if not _looks_like_header(header, required):
-        raise DataError(
-            f"{path}, line 1: is not a CSV header naming the columns {', '.join(required)} (none of them, "
-            "nor a near miss, was found). Is it the right file? Its first line must be a header such as "
-            f"{','.join(required)}."
-        )
-    for col in required:
-        if col not in header:
-            close = difflib.get_close_matches(col, header, n=1, cutoff=0.6)
-            hint = f" (found {excerpt(close[0])}: rename it to '{col}')" if close else ""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise DataError(f"{path}: CSV file not found.") from None
+    if path.is_dir():
+        raise DataError(f"{path}: is a folder, not a CSV file.")
+    for enc in _ENCODINGS:
+        try:
+            return _read_columns(path, enc, required, optional, progress if size > PROGRESS_BYTES else None, size)
+        except UnicodeDecodeError:
+            continue  # pragma: no cover - Latin-1 decodes any byte, so the loop always returns
+        except PermissionError:
+            raise DataError(f"{path}: CSV file cannot be read (permission denied).") from None
+    raise DataError(f"{path}: cannot be decoded as UTF-8, cp1252 or Latin-1; save it as UTF-8.")  # pragma: no cover
+
+
+def _nul_error(path: Path, line: int) -> DataError:
+    return DataError(
+        f"{path}, line {line}: holds a NUL byte, so it is not a text CSV file (a binary file, or UTF-16 "
+        "text: save it as UTF-8 CSV)."
+    )
+
+
+def _is_number(cell: str) -> bool:
+    """Whether a cell is a plain ASCII decimal number (as numpy's loadtxt reads them; no '1_000')."""
+    if not cell.isascii() or "_" in cell:
+        return False
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    return True
+
+
+def _read_columns(path, enc, required, optional, progress, size) -> dict[str, np.ndarray]:
+    with open(path, encoding=enc, errors="strict", newline=None) as fh:  # universal newlines: \n, \r\n, \r
+        first = fh.readline()
+        if enc != "utf-8-sig" and first.startswith("\u00ef\u00bb\u00bf"):  # a UTF-8 BOM on cp1252 text
+            first = first[3:]
+        if "\x00" in first:
+            raise _nul_error(path, 1)
+        header_line = first.rstrip("\n")
+        if not header_line.strip():
+            rest = fh.read(_BLOCK_CHARS)
+            if "\x00" in rest:
+                raise _nul_error(path, 1 + rest.count("\n", 0, rest.index("\x00")) + 1)
+            if not rest.strip():
+                raise DataError(f"{path}: file is empty; expected a header line {','.join(required)}.")
+        sep, header = _split_header(header_line, required)
+        if not _looks_like_header(header, required):
             raise DataError(
-                f"{path}, line 1: required column '{col}' is missing{hint}. The header must contain "
-                f"{', '.join(required)}; it is: {excerpt(lines[0].strip())}."
+                f"{path}, line 1: is not a CSV header naming the columns {', '.join(required)} (none of them, "
+                "nor a near miss, was found). Is it the right file? Its first line must be a header such as "
+                f"{','.join(required)}."
             )
-    wanted = [c for c in (*required, *optional) if c in header]
-    idx = {c: header.index(c) for c in wanted}
-    body = lines[1:]
-    if not body:
+        for col in required:
+            if col not in header:
+                close = difflib.get_close_matches(col, header, n=1, cutoff=0.6)
+                hint = f" (found {excerpt(close[0])}: rename it to '{col}')" if close else ""
+                raise DataError(
+                    f"{path}, line 1: required column '{col}' is missing{hint}. The header must contain "
+                    f"{', '.join(required)}; it is: {excerpt(header_line.strip())}."
+                )
+        wanted = [c for c in (*required, *optional) if c in header]
+        idx = {c: header.index(c) for c in wanted}
+        parts: dict[str, list[np.ndarray]] = {c: [] for c in wanted}
+        line_no, pending_blank, done, next_report = 1, None, len(first), 0.1
+        while True:
+            block = fh.readlines(_BLOCK_CHARS)
+            if not block:
+                break
+            start = line_no + 1  # line number of block[0]
+            line_no += len(block)
+            done += sum(map(len, block))
+            lines = [ln[:-1] if ln.endswith("\n") else ln for ln in block]
+            del block
+            nul = next((k for k, ln in enumerate(lines) if "\x00" in ln), None)
+            if nul is not None:
+                raise _nul_error(path, start + nul)
+            blank = [k for k, ln in enumerate(lines) if not ln.strip()]
+            if pending_blank is not None and len(blank) < len(lines):
+                raise DataError(f"{path}, line {pending_blank}: is empty inside the data; remove that line.")
+            if blank:
+                n_keep = len(lines)
+                while n_keep and not lines[n_keep - 1].strip():
+                    n_keep -= 1
+                if blank[0] < n_keep:
+                    raise DataError(f"{path}, line {start + blank[0]}: is empty inside the data; remove that line.")
+                if pending_blank is None:
+                    pending_blank = start + n_keep
+                lines = lines[:n_keep]
+            if lines:
+                for c, col in _parse_block(path, lines, start, sep, header, idx).items():
+                    parts[c].append(col)
+            if progress is not None and done >= next_report * size:
+                progress(f"reading {path.name}: {min(100.0, 100.0 * done / max(size, 1)):.0f} % "
+                         f"({line_no - 1} data lines)")
+                while next_report * size <= done:
+                    next_report += 0.1
+    if not parts[wanted[0]]:
         raise DataError(f"{path}: has a header but no data rows.")
+    out = {}
+    for c in wanted:  # one column at a time: the blocks are freed as the column is joined
+        out[c] = np.concatenate(parts.pop(c))
+    return out
+
+
+def _parse_block(path, lines, start, sep, header, idx) -> dict[str, np.ndarray]:
+    """The wanted columns of a block of non-blank data lines (``start`` = line number of the first)."""
     n_sep = len(header) - 1
-    counts = np.fromiter((ln.count(sep) for ln in body), dtype=np.int64, count=len(body))
+    counts = np.fromiter((ln.count(sep) for ln in lines), dtype=np.int64, count=len(lines))
     for k in np.flatnonzero(counts != n_sep):
-        ln = body[k]
+        ln = lines[k]
         fields = ln.split(sep)
         if len(fields) > len(header) and not any(f.strip() for f in fields[len(header):]):
             continue  # trailing separators only
-        where = f"{path}, line {k + 2}"
-        if not ln.strip():
-            raise DataError(f"{where}: is empty inside the data; remove that line.")
         decimal = (
             " A decimal comma (write 3.346, not 3,346) or a stray separator would do this."
             if sep == "," and len(fields) > len(header)
             else ""
         )
         raise DataError(
-            f"{where}: has {len(fields)} fields, but the header has {len(header)} "
+            f"{path}, line {start + k}: has {len(fields)} fields, but the header has {len(header)} "
             f"({excerpt(ln.strip())}).{decimal} Fix or remove that line."
         )
-    rows = [ln.split(sep) for ln in body]
+    cols = list(idx.values())
+    if sep == ",":
+        try:
+            arr = np.loadtxt(lines, delimiter=",", usecols=cols, dtype=np.float64, ndmin=2, comments=None)
+        except ValueError:
+            pass  # find the cell below
+        else:
+            return {c: np.ascontiguousarray(arr[:, j]) for j, c in enumerate(idx)}
+    rows = [ln.split(sep) for ln in lines]
     out = {}
     for c, j in idx.items():
         cells = [r[j] for r in rows]
         if sep != ",":
             cells = [_decimal_comma(x) for x in cells]
-        try:
-            out[c] = np.array(cells, dtype=np.float64)
-        except ValueError:
-            for k, cell in enumerate(cells):
-                try:
-                    float(cell)
-                except ValueError:
-                    raise DataError(
-                        f"{path}, column '{c}', line {k + 2}: {excerpt(cell.strip())} is not a number. "
-                        "Fix that cell (use '.' as decimal separator, no units in cells)."
-                    ) from None
-            raise  # pragma: no cover - numpy and float() disagree
+        for k, cell in enumerate(cells):
+            if not _is_number(cell):
+                raise DataError(
+                    f"{path}, column '{c}', line {start + k}: {excerpt(cell.strip())} is not a number. "
+                    "Fix that cell (use '.' as decimal separator, no units in cells)."
+                )
+        out[c] = np.array([float(x) for x in cells], dtype=np.float64)
     return out
 
 
@@ -242,9 +345,12 @@ def write_ocv_csv(table: OCVTable, path: Path) -> None:
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 
-def read_test_csv(path: Path, *, _where: str | None = None, **scalars) -> Test:
-    """Read one test CSV into a validated :class:`Test` (``scalars`` as for ``make_test``)."""
-    cols = read_csv_columns(path, TEST_COLUMNS, optional=("temperature_c",))
+def read_test_csv(
+    path: Path, *, progress: Callable[[str], None] | None = None, _where: str | None = None, **scalars
+) -> Test:
+    """Read one test CSV into a validated :class:`Test` (``scalars`` as for ``make_test``; ``progress``
+    as for :func:`read_csv_columns`)."""
+    cols = read_csv_columns(path, TEST_COLUMNS, optional=("temperature_c",), progress=progress)
     return make_test(
         cols["time_s"],
         cols["current_a"],
@@ -355,7 +461,9 @@ def _inside(folder: Path, name, where: str, key: str, allow_outside: bool) -> Pa
     return path
 
 
-def load_campaign(path: str | os.PathLike, *, allow_outside: bool = False) -> Campaign:
+def load_campaign(
+    path: str | os.PathLike, *, allow_outside: bool = False, progress: Callable[[str], None] | None = None
+) -> Campaign:
     """Read a campaign folder (or its ``campaign.json``) into a :class:`Campaign`.
 
     Every test is validated (see :func:`~lpvjax.data.make_test`); a missing
@@ -364,6 +472,8 @@ def load_campaign(path: str | os.PathLike, *, allow_outside: bool = False) -> Ca
     :class:`DataError` that names it.  The files the manifest names must lie
     inside the campaign folder after resolving symlinks (``..`` and absolute
     paths that leave it are refused) unless ``allow_outside`` is True.
+    ``progress(message)``, when given, hears how the reading of large CSV
+    files (over :data:`PROGRESS_BYTES`) advances.
     """
     path = Path(path)
     folder = path.parent if path.suffix == ".json" else path
@@ -420,7 +530,7 @@ def load_campaign(path: str | os.PathLike, *, allow_outside: bool = False) -> Ca
                                          hint=f"a charging efficiency in (0, {MAX_COULOMBIC_EFFICIENCY:g}]"),
         )
         extra = tuple((key, json.dumps(val)) for key, val in d.items() if key not in _DATASET_KEYS)
-        test = read_test_csv(csv, role=role, extra=extra, _where=where, **scalars)
+        test = read_test_csv(csv, role=role, extra=extra, progress=progress, _where=where, **scalars)
         peak = float(np.max(np.abs(test.current_a)))
         if test.capacity_ah > _MAH_CAPACITY_AH and peak < _MAH_C_RATE * test.capacity_ah:
             own = "capacity_ah" in d

@@ -179,7 +179,7 @@ def cmd_fit(args) -> int:
     from .serialization import save_model
 
     out = check_output_file(args.output)
-    campaign = load_campaign(args.campaign, allow_outside=args.allow_outside)
+    campaign = load_campaign(args.campaign, allow_outside=args.allow_outside, progress=_say)
     t0 = time.perf_counter()
     current: list[float | None] = [None]
 
@@ -306,7 +306,7 @@ def cmd_validate(args) -> int:
     from .serialization import json_safe, load_model
 
     model, meta = load_model(args.model)
-    campaign = load_campaign(args.campaign, allow_outside=args.allow_outside)
+    campaign = load_campaign(args.campaign, allow_outside=args.allow_outside, progress=_say)
     _warn_capacity(meta, campaign, args.model)
     _say(f"simulating {sum(t.role in ('fit', 'validate') for t in campaign.tests)} fit/validate tests ...")
     scores = validate_campaign(model, campaign, extrapolate=args.extrapolate)
@@ -337,7 +337,7 @@ def cmd_plot(args) -> int:
 
     check_output_folder(args.output)
     model, meta = load_model(args.model)
-    campaign = load_campaign(args.campaign, allow_outside=args.allow_outside)
+    campaign = load_campaign(args.campaign, allow_outside=args.allow_outside, progress=_say)
     _warn_capacity(meta, campaign, args.model)
     temps = [t for t in campaign.temperatures if model.temperature_range[0] <= t <= model.temperature_range[1]]
     _say(f"drawing figures for {len(temps)} temperatures into {args.output}/ ...")
@@ -394,7 +394,7 @@ def _read_profile(args):
     ocv_path = Path(args.ocv)
     capacity, eta = args.capacity, args.coulombic_efficiency
     if ocv_path.is_dir() or ocv_path.suffix == ".json":  # a campaign: its OCV table, capacity and efficiency
-        camp = load_campaign(ocv_path, allow_outside=args.allow_outside)
+        camp = load_campaign(ocv_path, allow_outside=args.allow_outside, progress=_say)
         if camp.ocv is None:
             raise LpvjaxError(f"{ocv_path}: campaign has no OCV table ('ocv' in campaign.json); give --ocv ocv.csv.")
         ocv = camp.ocv
@@ -456,7 +456,7 @@ def cmd_simulate(args) -> int:
                                 ("--coulombic-efficiency", args.coulombic_efficiency)) if v is not None]
         if given:
             raise LpvjaxError(f"{', '.join(given)}: only for a profile CSV; a campaign's tests carry their own.")
-        campaign = load_campaign(src, allow_outside=args.allow_outside)
+        campaign = load_campaign(src, allow_outside=args.allow_outside, progress=_say)
         _warn_capacity(meta, campaign, args.model)
         ocv = campaign_ocv(campaign)
         runs = [(t, True) for t in _pick_tests(campaign, args.test)]
@@ -537,7 +537,7 @@ def cmd_diagnose(args) -> int:
     if args.figures:
         check_output_folder(args.figures, "--figures")
     model, meta = load_model(args.model)
-    campaign = load_campaign(args.campaign, allow_outside=args.allow_outside)
+    campaign = load_campaign(args.campaign, allow_outside=args.allow_outside, progress=_say)
     _check_model_matches(meta, campaign, args.model)
     ocv = campaign_ocv(campaign)
     tests = [t for t in campaign.tests if t.role in ("fit", "validate")]

@@ -638,3 +638,39 @@ def test_temperature_labels_swapped_warn():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         check_temperature_labels(_tiny_model(r0=(0.02, 0.012)))
+
+
+# --------------------------------------------------------------------------
+# large files: parsed in blocks (memory near the columns' size), with progress
+
+
+@pytest.mark.parametrize("block", [64, 1000, 1 << 22])
+def test_block_parsing_same_values_and_line_numbers(camp, monkeypatch, block):
+    import lpvjax.campaign as campaign_module
+
+    monkeypatch.setattr(campaign_module, "_BLOCK_CHARS", block)
+    ref = np.loadtxt(camp / "test.csv", delimiter=",", skiprows=1)
+    c = load_campaign(camp)
+    np.testing.assert_array_equal(np.c_[c.tests[0].time_s, c.tests[0].current_a, c.tests[0].voltage_v], ref)
+    lines = (camp / "test.csv").read_text().splitlines()
+    for k, bad, message in [
+        (250, "249.0,x,3.3", r"column 'current_a', line 251: 'x' is not a number"),
+        (200, "", r"line 201: is empty inside the data"),
+        (290, "289.0,1.0", r"line 291: has 2 fields"),
+    ]:
+        edited = lines.copy()
+        edited[k] = bad
+        (camp / "test.csv").write_text("\n".join(edited) + "\n\n\n")  # trailing blank lines are fine
+        with pytest.raises(DataError, match=message):
+            load_campaign(camp)
+
+
+def test_progress_on_large_files(camp, monkeypatch):
+    import lpvjax.campaign as campaign_module
+
+    monkeypatch.setattr(campaign_module, "PROGRESS_BYTES", 0)
+    monkeypatch.setattr(campaign_module, "_BLOCK_CHARS", 500)
+    said = []
+    load_campaign(camp, progress=said.append)
+    assert said and said[-1].startswith("reading test.csv: 100 %") and "300 data lines" in said[-1]
+    assert len(said) <= 11
