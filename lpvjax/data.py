@@ -7,7 +7,11 @@ count charge.  Arrays are ``numpy`` float64 at this edge of the library.
 
 Time convention (zero-order hold): sample ``k`` holds its current and voltage
 over ``[t_k, t_{k+1})``.  Coulomb counting and resampling both follow it, so
-resampling by window averaging conserves charge exactly.
+resampling by window averaging conserves charge exactly.  A gap in time (a
+step longer than :data:`GAP_FACTOR` median periods and :data:`GAP_MIN_S`
+seconds) is treated the same way, the sample before it held over the whole
+gap; :func:`make_test` warns about it, with the current and charge held, so
+that a test can be split there when the cell did something else.
 
 Reading and writing campaign folders lives in :mod:`lpvjax.campaign`.
 """
