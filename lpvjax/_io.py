@@ -84,11 +84,14 @@ def atomic_open(path: str | os.PathLike, mode: str = "w", *, encoding: str | Non
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         if fd >= 0:
             os.close(fd)
         with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(e, OSError) and e.errno is not None:  # full disk, file-size limit ...: say what survived
+            raise OSError(e.errno, f"{e.strerror or e}: {path} was not written; a file already there is "
+                                   "unchanged") from e
         raise
     _fsync_dir(folder)
 

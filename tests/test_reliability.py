@@ -266,7 +266,8 @@ def test_failed_writes_keep_old_files(tmp_path, monkeypatch, exc):
         raise exc
 
     monkeypatch.setattr(_io.os, "fsync", boom)  # the data are written, then the disk fails
-    with pytest.raises(type(exc)):
+    with pytest.raises(type(exc), match="m.json was not written; a file already there is unchanged"
+                       if isinstance(exc, OSError) else None):
         save_model(_tiny_model(r0=(0.03, 0.02)), model)
     with pytest.raises(type(exc)):
         save_campaign(c, out)
