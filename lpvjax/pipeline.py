@@ -24,6 +24,9 @@ from .ocv import OCVTable
 from .simulate import simulate
 from .trim import Knee, knee, trim
 
+#: Currents below this C-rate are rest (sensor noise) when placing the default knots.
+REST_C_RATE = 0.01
+
 DEFAULT_KNOTS = tuple(np.round(np.arange(0.1, 0.95, 0.1), 10))
 
 
@@ -41,7 +44,8 @@ def default_knots(tests: Sequence[Test], margin: float = 0.02) -> np.ndarray:
     """The paper's knots every 10 % SoC that every temperature's fit tests can identify.
 
     A knot must lie below the highest SoC reached in *each* current direction
-    at every temperature (by ``margin``); of the
+    (currents above C/100: noise at rest does not count) at every temperature
+    (by ``margin``); of the
     knots at or below the lowest SoC only the highest is kept (below the data
     the others would be collinear with it).
     """
@@ -49,7 +53,9 @@ def default_knots(tests: Sequence[Test], margin: float = 0.02) -> np.ndarray:
 
     by_temp: dict[float, list[tuple[np.ndarray, np.ndarray]]] = {}
     for t in tests:
-        by_temp.setdefault(t.temperature_c, []).append((soc(t), t.current_a))
+        # a direction counts where the current exceeds C/100: sensor noise at rest is no excitation
+        live = np.abs(t.current_a) > REST_C_RATE * t.capacity_ah
+        by_temp.setdefault(t.temperature_c, []).append((soc(t)[live], t.current_a[live]))
     # the SoC range in which *both* directions were exercised, at every temperature
     ranges = []
     for pairs in by_temp.values():

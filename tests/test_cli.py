@@ -30,7 +30,7 @@ def test_fit_validate_json(small_campaign, fitted, capsys):
     files = {t["file"]: t for t in doc["tests"]}
     assert set(files) == {"step_15C.csv", "step_35C.csv", "pulse_15C.csv", "pulse_35C.csv"}
     for t in doc["tests"]:
-        assert set(t) == {"file", "role", "temperature_c", "rms_mv", "rms_mv_soc_5_95"}
+        assert set(t) == {"file", "role", "temperature_c", "rms_mv", "rms_mv_soc_5_95", "knee_trimmed_s"}
         assert 0.5 < t["rms_mv"] < 3.0  # 1 mV noise in the synthetic data
     assert files["pulse_15C.csv"]["role"] == "validate"
 
