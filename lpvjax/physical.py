@@ -35,6 +35,8 @@ from ._recurrence import linear_recurrence
 
 #: Node values are kept at or above this fraction of the median |value| of their gain.
 FLOOR_FRACTION = 1e-2
+#: Weight of the SoC-smoothness penalty, relative to a gain's mean node information.
+SMOOTH = 1e-3
 
 
 @dataclass(frozen=True)
@@ -124,6 +126,7 @@ def fit_standard_form(
     knots: np.ndarray,
     *,
     floor_fraction: float | None = FLOOR_FRACTION,
+    smooth: float | None = SMOOTH,
     node_names: Sequence[str] | None = None,
 ) -> StandardFit:
     """``B``, ``D``, ``x0`` of ``x+ = diag(lam) x + B mu``, ``y = -sum(x) + D mu`` with positive resistances.
@@ -134,7 +137,11 @@ def fit_standard_form(
     b_k(node) / (1 - lam_k) >= floor`` and ``R0(node) = -D(node) >= floor``
     at every SoC node and direction, with ``floor = floor_fraction`` times the
     median |node value| of that gain in the unconstrained fit (``None``: no bound, the plain
-    least squares).
+    least squares).  ``smooth`` weighs a penalty on the differences between neighbouring
+    SoC nodes of each gain, relative to the mean information (Gram diagonal) of that
+    gain's nodes: a well-excited node hardly feels it, a node the data barely see
+    (few samples near it, e.g. charging at low SoC) follows its neighbours (``None`` or
+    0: no penalty).
     """
     lam = np.asarray(lam, np.float64)
     n, s1 = lam.size, knots.size + 1
@@ -159,26 +166,27 @@ def fit_standard_form(
         yy += float(y @ y - h_x @ gi @ h_x)
     # sign so that every bounded variable is a resistance-like positive quantity
     sign = np.concatenate([np.repeat(1.0 / (1.0 - lam), m), -np.ones(m)])
-    # node value v = w / sign: b = R (1 - lam) for branches, D = -R0
-    scale = np.sqrt(np.maximum(np.diag(S), 1e-300))
-    Ss = S / np.outer(scale, scale)
-    rs = r / scale
-    v_free = np.linalg.lstsq(Ss, rs, rcond=1e-13)[0] / scale
-    w_free = v_free * sign
+    # node value v = w / sign: b = R (1 - lam) for branches, D = -R0; w are resistances (ohm)
+    Sw = S / np.outer(sign, sign)
+    rw = r / sign
+    # smoothness across SoC nodes: a node the data barely see follows its neighbours instead
+    # of taking an arbitrary value (it would be extrapolated, e.g. below the lowest knot)
+    if smooth is not None and smooth > 0 and s1 > 1:
+        d1 = np.diff(np.eye(s1), axis=0)
+        info = np.diag(Sw).reshape(2 * (n + 1), s1).mean(axis=1)  # per (gain, direction)
+        Sw = Sw + np.kron(np.diag(smooth * info), d1.T @ d1)
+    sc = np.sqrt(np.maximum(np.diag(Sw), 1e-300))
+    w_free = np.linalg.lstsq(Sw / np.outer(sc, sc), rw / sc, rcond=1e-13)[0] / sc
     groups = w_free.reshape(n + 1, 2, s1)
     floor = (-np.inf if floor_fraction is None else floor_fraction) * np.median(np.abs(groups), axis=-1, keepdims=True) * np.ones_like(groups)
     floor = (floor if floor_fraction is None else np.maximum(floor, 1e-12)).ravel()
     if np.all(w_free >= floor):
-        v = v_free
+        w = w_free
         moved: tuple[str, ...] = ()
     else:
-        # w = floor + u, u >= 0; in v: v = (floor + u) / sign
-        Sw = S / np.outer(sign, sign)
-        rw = r / sign - Sw @ floor
-        sc = np.sqrt(np.maximum(np.diag(Sw), 1e-300))
-        u = nnls_gram(Sw / np.outer(sc, sc), rw / sc) / sc
+        # w = floor + u, u >= 0
+        u = nnls_gram(Sw / np.outer(sc, sc), (rw - Sw @ floor) / sc) / sc
         w = floor + u
-        v = w / sign
         names = node_names or [f"{x:g}" for x in np.concatenate([knots, [1.0]])]
         lines = []
         for idx in np.flatnonzero(w_free < floor):
@@ -189,6 +197,7 @@ def fit_standard_form(
                 f"{w_free[idx]:.4g} ohm, kept at {w[idx]:.3g} ohm (>= {floor[idx]:.3g})"
             )
         moved = tuple(lines)
+    v = w / sign
     coef = tmat @ v
     B = coef[: n * m].reshape(n, m)
     D = coef[n * m :].reshape(1, m)

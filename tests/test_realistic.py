@@ -58,7 +58,7 @@ def test_standard_form_fit_recovers_a_known_rc_model(rng):
                (np.array([4.0, 3.0, 3.5]) * 1e-4, np.array([3.0, 2.0, 2.5]) * 1e-4)]
     d_nodes = (-np.array([30.0, 25.0, 28.0]) * 1e-3, -np.array([35.0, 30.0, 31.0]) * 1e-3)
     mu, y, B, D = _rc_data(rng, lam, knots, b_nodes, d_nodes)
-    fit = fit_standard_form([(mu, y)], lam, knots)
+    fit = fit_standard_form([(mu, y)], lam, knots, smooth=None)
     assert fit.moved == ()
     np.testing.assert_allclose(fit.D, D, atol=2e-4)
     np.testing.assert_allclose(fit.B, B, atol=2e-4)
@@ -72,7 +72,7 @@ def test_standard_form_fit_holds_negative_nodes_and_says_so(rng):
                (np.array([4.0, -3.0, 3.5]) * 1e-4, np.array([3.0, 2.0, 2.5]) * 1e-4)]
     d_nodes = (-np.array([30.0, 25.0, 28.0]) * 1e-3, -np.array([35.0, 30.0, 31.0]) * 1e-3)
     mu, y, _, _ = _rc_data(rng, lam, knots, b_nodes, d_nodes)
-    fit = fit_standard_form([(mu, y)], lam, knots)
+    fit = fit_standard_form([(mu, y)], lam, knots, smooth=None)
     assert len(fit.moved) >= 1 and any("R_2 (charge) at SoC node 0.6" in m for m in fit.moved)
     from lpvjax.model import node_matrix
 
@@ -84,7 +84,7 @@ def test_standard_form_fit_holds_negative_nodes_and_says_so(rng):
         assert np.all(-(M @ fit.D[0, k * s1:(k + 1) * s1]) > 0)
     # optimality: no better than the unconstrained fit, no worse than a feasible point built
     # from it (its negative node held at the same floor, the initial state zero)
-    free = fit_standard_form([(mu, y)], lam, knots, floor_fraction=None)
+    free = fit_standard_form([(mu, y)], lam, knots, floor_fraction=None, smooth=None)
     assert free.moved == () and free.sse <= fit.sse
     minv = np.linalg.inv(M)
     b_alt = free.B.copy()
@@ -95,6 +95,30 @@ def test_standard_form_fit_holds_negative_nodes_and_says_so(rng):
     x = linear_recurrence(lam[:, None], (mu @ b_alt.T).T)[:, :-1]
     sse_alt = float(np.sum((y - (-x.sum(0) + mu @ free.D[0])) ** 2))
     assert fit.sse <= sse_alt
+
+
+def test_smoothness_holds_an_unexcited_node_near_its_neighbours(rng):
+    # the default smoothness keeps the fit at the truth where the data see every node, and
+    # keeps a node the data never reach (charging only above SoC 0.45) near its neighbour
+    knots = np.array([0.3, 0.6])
+    lam = np.array([0.8, 0.98])
+    b_nodes = [(np.array([2.0, 2.5, 3.0]) * 1e-3, np.array([1.5, 2.0, 2.2]) * 1e-3),
+               (np.array([4.0, 3.0, 3.5]) * 1e-4, np.array([3.0, 2.0, 2.5]) * 1e-4)]
+    d_nodes = (-np.array([30.0, 25.0, 28.0]) * 1e-3, -np.array([35.0, 30.0, 31.0]) * 1e-3)
+    mu, y, B, D = _rc_data(rng, lam, knots, b_nodes, d_nodes)
+    fit = fit_standard_form([(mu, y)], lam, knots)
+    np.testing.assert_allclose(fit.D, D, atol=1e-3)
+    from lpvjax.model import node_matrix
+
+    M = node_matrix(knots)
+    z = 0.9 - np.arange(y.size) * 0.7 / y.size
+    low_charge = (z < 0.45) & (mu[:, 0] < 0)
+    mu2, y2 = mu.copy(), y.copy()
+    mu2[low_charge, :3] = 0.0  # no charging below 0.45: the charge node at 0.3 is barely seen
+    plain = fit_standard_form([(mu2, y2)], lam, knots, smooth=None, floor_fraction=None)
+    smooth = fit_standard_form([(mu2, y2)], lam, knots)
+    r0_plain, r0_smooth = -(M @ plain.D[0, :3]), -(M @ smooth.D[0, :3])
+    assert abs(r0_smooth[0] - r0_smooth[1]) <= abs(r0_plain[0] - r0_plain[1]) + 1e-12
 
 
 def _collapsing_test(knee_at: bool):
