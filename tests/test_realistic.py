@@ -36,6 +36,14 @@ def test_bound_eigenvalues_reports_what_moved():
     assert len(notes) == 2 and "integrator or unstable" in notes[1] and "bound 100 s" in notes[1]
 
 
+#: A known two-branch standard-form truth: knots, eigenvalues, node values of B and D per direction.
+KNOTS = np.array([0.3, 0.6])
+LAM = np.array([0.8, 0.98])
+B_NODES = [(np.array([2.0, 2.5, 3.0]) * 1e-3, np.array([1.5, 2.0, 2.2]) * 1e-3),
+           (np.array([4.0, 3.0, 3.5]) * 1e-4, np.array([3.0, 2.0, 2.5]) * 1e-4)]
+D_NODES = (-np.array([30.0, 25.0, 28.0]) * 1e-3, -np.array([35.0, 30.0, 31.0]) * 1e-3)
+
+
 def _rc_data(rng, lam, knots, b_nodes, d_nodes, n=6000, noise=1e-4):
     """Over-voltage of a known standard-form model (node values -> coefficients) on a random profile."""
     from lpvjax.model import node_matrix
@@ -52,11 +60,7 @@ def _rc_data(rng, lam, knots, b_nodes, d_nodes, n=6000, noise=1e-4):
 
 
 def test_standard_form_fit_recovers_a_known_rc_model(rng):
-    knots = np.array([0.3, 0.6])
-    lam = np.array([0.8, 0.98])
-    b_nodes = [(np.array([2.0, 2.5, 3.0]) * 1e-3, np.array([1.5, 2.0, 2.2]) * 1e-3),
-               (np.array([4.0, 3.0, 3.5]) * 1e-4, np.array([3.0, 2.0, 2.5]) * 1e-4)]
-    d_nodes = (-np.array([30.0, 25.0, 28.0]) * 1e-3, -np.array([35.0, 30.0, 31.0]) * 1e-3)
+    knots, lam, b_nodes, d_nodes = KNOTS, LAM, B_NODES, D_NODES
     mu, y, B, D = _rc_data(rng, lam, knots, b_nodes, d_nodes)
     fit = fit_standard_form([(mu, y)], lam, knots, smooth=None)
     assert fit.moved == ()
@@ -65,12 +69,9 @@ def test_standard_form_fit_recovers_a_known_rc_model(rng):
 
 
 def test_standard_form_fit_holds_negative_nodes_and_says_so(rng):
-    knots = np.array([0.3, 0.6])
-    lam = np.array([0.8, 0.98])
+    knots, lam, d_nodes = KNOTS, LAM, D_NODES
     # the slow branch's charge gain is truly negative at one node: unconstrained LS follows it
-    b_nodes = [(np.array([2.0, 2.5, 3.0]) * 1e-3, np.array([1.5, 2.0, 2.2]) * 1e-3),
-               (np.array([4.0, -3.0, 3.5]) * 1e-4, np.array([3.0, 2.0, 2.5]) * 1e-4)]
-    d_nodes = (-np.array([30.0, 25.0, 28.0]) * 1e-3, -np.array([35.0, 30.0, 31.0]) * 1e-3)
+    b_nodes = [B_NODES[0], (np.array([4.0, -3.0, 3.5]) * 1e-4, B_NODES[1][1])]
     mu, y, _, _ = _rc_data(rng, lam, knots, b_nodes, d_nodes)
     fit = fit_standard_form([(mu, y)], lam, knots, smooth=None)
     assert len(fit.moved) >= 1 and any("R_2 (charge) at SoC node 0.6" in m for m in fit.moved)
@@ -100,11 +101,7 @@ def test_standard_form_fit_holds_negative_nodes_and_says_so(rng):
 def test_smoothness_holds_an_unexcited_node_near_its_neighbours(rng):
     # the default smoothness keeps the fit at the truth where the data see every node, and
     # keeps a node the data never reach (charging only above SoC 0.45) near its neighbour
-    knots = np.array([0.3, 0.6])
-    lam = np.array([0.8, 0.98])
-    b_nodes = [(np.array([2.0, 2.5, 3.0]) * 1e-3, np.array([1.5, 2.0, 2.2]) * 1e-3),
-               (np.array([4.0, 3.0, 3.5]) * 1e-4, np.array([3.0, 2.0, 2.5]) * 1e-4)]
-    d_nodes = (-np.array([30.0, 25.0, 28.0]) * 1e-3, -np.array([35.0, 30.0, 31.0]) * 1e-3)
+    knots, lam, b_nodes, d_nodes = KNOTS, LAM, B_NODES, D_NODES
     mu, y, B, D = _rc_data(rng, lam, knots, b_nodes, d_nodes)
     fit = fit_standard_form([(mu, y)], lam, knots)
     np.testing.assert_allclose(fit.D, D, atol=1e-3)
