@@ -113,17 +113,48 @@ def hankel_gram(w: np.ndarray, block_rows: int) -> np.ndarray:
     j = n - k + 1
     g = np.empty((k * m, k * m))
     for d in range(k):
-        # block (p, p + d) = sum_{t=p}^{p+j-1} w[t] w[t+d]^T
-        full = w[: n - d].T @ w[d:]  # t = 0 .. n-1-d
-        head = np.zeros((m, m))
-        for p in range(k - d):
-            tail_lo = p + j  # terms t = p+j .. n-1-d are outside the window
-            tail = w[tail_lo : n - d].T @ w[tail_lo + d : n] if tail_lo < n - d else 0.0
-            blk = full - head - tail
-            g[p * m : (p + 1) * m, (p + d) * m : (p + d + 1) * m] = blk
-            g[(p + d) * m : (p + d + 1) * m, p * m : (p + 1) * m] = blk.T
-            head = head + np.outer(w[p], w[p + d])
+        # block (p, p + d) = sum_{t=p}^{p+j-1} w[t] w[t+d]^T: the full lagged product less the
+        # terms before p (head) and after p + j - 1 (tail); both are cumulative sums over the
+        # first / last k samples, so no loop over p
+        full = w[: n - d].T @ w[d:]
+        npd = k - d  # block rows p = 0 .. k-d-1
+        outer_head = w[: npd, :, None] * w[d : d + npd, None, :]
+        head = np.concatenate([np.zeros((1, m, m)), np.cumsum(outer_head, axis=0)[:-1]])  # t < p
+        lo = j  # the tail of row p runs t = p + j .. n - 1 - d
+        outer_tail = w[lo : n - d, :, None] * w[lo + d : n, None, :]  # t = j .. n-1-d (k-1-d terms)
+        rev = np.cumsum(outer_tail[::-1], axis=0)[::-1]  # rev[q] = sum_{t >= j + q}
+        tail = np.concatenate([rev, np.zeros((1, m, m))])[:npd]  # row p starts at q = p
+        blocks = full[None] - head - tail  # (npd, m, m)
+        for p in range(npd):
+            g[p * m : (p + 1) * m, (p + d) * m : (p + d + 1) * m] = blocks[p]
+            g[(p + d) * m : (p + d + 1) * m, p * m : (p + 1) * m] = blocks[p].T
     return g
+
+
+def _rank_and_condition(g: np.ndarray, max_condition: float) -> tuple[int, float]:
+    """Numerical rank and condition number of the symmetric PSD ``g``.
+
+    A Cholesky factorisation first (a third of an eigendecomposition's cost): when it
+    succeeds with every pivot ``L_kk^2`` above ``lambda_max / max_condition`` (``lambda_max``
+    by power iteration), ``g`` has full rank and its condition number is reported as
+    ``lambda_max / min L_kk^2``, a lower bound of the true one (``lambda_min <= min
+    L_kk^2``).  Otherwise the eigenvalues give both exactly.
+    """
+    v = np.ones(g.shape[0]) / np.sqrt(g.shape[0])
+    for _ in range(30):
+        w = g @ v
+        v = w / max(np.linalg.norm(w), 1e-300)
+    top = max(float(v @ g @ v), 1e-300)
+    try:
+        piv = np.diagonal(np.linalg.cholesky(g)) ** 2
+    except np.linalg.LinAlgError:
+        piv = None
+    if piv is not None and piv.min() > top / max_condition:
+        return int(g.shape[0]), float(top / piv.min())
+    ev = np.linalg.eigvalsh(g)
+    top = max(ev[-1], 1e-300)
+    rank = int(np.count_nonzero(ev > top * 1e-12))
+    return rank, (float(top / ev[0]) if ev[0] > 0 else float("inf"))
 
 
 def _battery_hints(current_a: np.ndarray, z: np.ndarray, knots: np.ndarray) -> list[str]:
@@ -197,10 +228,7 @@ def check_excitation(
         problems.append(f"channel(s) {', '.join(dead)} are identically zero")
     scaled = mu / np.where(rms > 0, rms, 1.0)
     g = hankel_gram(scaled, block_rows) / (n - block_rows + 1)
-    ev = np.linalg.eigvalsh(g)
-    top = max(ev[-1], 1e-300)
-    rank = int(np.count_nonzero(ev > top * 1e-12))
-    cond = float(top / ev[0]) if ev[0] > 0 else float("inf")
+    rank, cond = _rank_and_condition(g, max_condition)
     if not dead and (rank < g.shape[0] or cond > max_condition):
         cg = scaled.T @ scaled / n
         cev, cvec = np.linalg.eigh(cg)
