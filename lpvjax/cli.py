@@ -444,6 +444,7 @@ def cmd_simulate(args) -> int:
     from .pipeline import campaign_ocv
     from .serialization import load_model
     from .simulate import simulate
+    from .trim import knee, trim
 
     model, meta = load_model(args.model)
     src = Path(args.source)
@@ -459,7 +460,12 @@ def cmd_simulate(args) -> int:
         campaign = load_campaign(src, allow_outside=args.allow_outside, progress=_say)
         _warn_capacity(meta, campaign, args.model)
         ocv = campaign_ocv(campaign)
-        runs = [(t, True) for t in _pick_tests(campaign, args.test)]
+        runs = []
+        for t in _pick_tests(campaign, args.test):
+            at = None if args.no_trim else knee(t, ocv)
+            if at is not None:
+                _say(at.describe() + " (as in fit and validate; --no-trim simulates the whole test)")
+            runs.append((trim(t, at), True))
     else:
         if args.test is not None:
             raise LpvjaxError(f"--test: only for a campaign folder; {src} is a single profile.")
@@ -857,6 +863,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="CSV to write (a folder when several tests are simulated)")
     s.add_argument("--extrapolate", action="store_true",
                    help="allow temperatures and SoC outside the model's identified range")
+    s.add_argument("--no-trim", action="store_true",
+                   help="simulate a campaign test whole, with its end-of-discharge knee (by default the knee, "
+                        "which fit and validate leave out, is trimmed and reported)")
     s.add_argument("--use-measured-temperature", action="store_true",
                    help="evaluate the model at the measured temperature_c column instead of the soak temperature")
     pg = s.add_argument_group("profile CSV only")

@@ -224,7 +224,8 @@ def singular_values(results_or_models, max_shown: int = 15) -> Figure:
 # Figs. 7-8: voltage fit
 
 
-def voltage_fit(model, test, ocv, *, x0=None, extrapolate: bool = False, title: str | None = None) -> Figure:
+def voltage_fit(model, test, ocv, *, x0=None, extrapolate: bool = False, title: str | None = None,
+                trim_knee: bool = True) -> Figure:
     """Measured vs simulated terminal voltage over time (h), and the error (mV) below (Figs. 7-8).
 
     ``model`` is an :class:`LPVModel` (or an :class:`IsothermalModel`, run as
@@ -232,9 +233,15 @@ def voltage_fit(model, test, ocv, *, x0=None, extrapolate: bool = False, title: 
     ``ocv`` the campaign's OCV table.  The simulation starts from ``x0``
     (default zero, as :func:`lpvjax.validate_campaign`).  The RMS error is in
     the legend and the title.  A temperature outside the model's grid is an
-    error unless ``extrapolate``.
+    error unless ``extrapolate``.  With ``trim_knee`` the test's end-of-discharge knee
+    (:mod:`lpvjax.trim`), which identification and scoring leave out too, is not drawn; the
+    title says how much was trimmed.
     """
     from .simulate import simulate
+    from .trim import knee, trim
+
+    at = knee(test, ocv) if trim_knee else None
+    test = trim(test, at)
 
     iso = model.model if isinstance(model, IsothermalResult) else model
     if isinstance(iso, IsothermalModel) and not extrapolate and abs(iso.temperature_c - test.temperature_c) > 1e-9:
@@ -264,7 +271,8 @@ def voltage_fit(model, test, ocv, *, x0=None, extrapolate: bool = False, title: 
     ax_e.set_ylabel("sim. - meas. (mV)")
     ax_e.grid(True, alpha=0.3)
     name = _short_name(test.source)
-    fig.suptitle(title or f"{name} at {_fmt_temp(test.temperature_c)}: voltage RMS error {rms:.2f} mV")
+    trimmed = "" if at is None else f" (end-of-discharge knee, last {at.trimmed_s:.0f} s, not drawn)"
+    fig.suptitle(title or f"{name} at {_fmt_temp(test.temperature_c)}: voltage RMS error {rms:.2f} mV{trimmed}")
     return fig
 
 
