@@ -193,45 +193,53 @@ class _Cell:
         pv = self.pv.copy()
         if initial_hysteresis is not None and "Initial hysteresis state in positive electrode" in pv.keys():
             pv.update({"Initial hysteresis state in positive electrode": float(initial_hysteresis)})
-        sim = pybamm.Simulation(self.model, parameter_values=pv, solver=pybamm.IDAKLUSolver())
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            sim.build(initial_soc=float(initial_soc))
+            # SoC between the cell's own cut-offs; then PyBaMM's upper cut-off moves above the
+            # cycler's limit, which is applied below (PyBaMM would end the whole test there and
+            # refuse to start the rest that follows)
+            pv.set_initial_state(float(initial_soc), options=self.model.options)
+            pv.update({"Upper voltage cut-off [V]": self.v_max + 0.2})
+            sim = pybamm.Simulation(self.model, parameter_values=pv, solver=pybamm.IDAKLUSolver())
+            sim.build()
         cur = np.asarray(current_a, np.float64).copy()
         v = np.empty(cur.size)
         sol, a, limited = None, 0, 0
+
+        def step(n_samples, current, start):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                return sim.step(n_samples * dt_s, t_eval=np.linspace(0.0, n_samples * dt_s, n_samples + 1),
+                                inputs={"Current function [A]": float(current)}, save=False,
+                                starting_solution=start)
+
+        def samples(solution, n_samples):
+            seg = solution.sub_solutions[-1] if getattr(solution, "sub_solutions", None) else solution
+            ts = seg.t - seg.t[0]
+            k = np.arange(n_samples) * dt_s
+            got = int(np.count_nonzero(k <= ts[-1] + 1e-9))
+            return np.interp(k[:got], ts, np.asarray(seg["Voltage [V]"].entries)), got
+
         while a < cur.size:
             b = a + 1
             while b < cur.size and cur[b] == cur[a]:
                 b += 1
             n = int(b - a)
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    new = sim.step(n * dt_s, t_eval=np.linspace(0.0, n * dt_s, n + 1),
-                                   inputs={"Current function [A]": float(cur[a])}, save=False,
-                                   starting_solution=sol)
-            except pybamm.SolverError as e:  # a cut-off already violated as the step starts
-                if "Events" not in str(e) or sol is None:
-                    raise
-                if cur[a] < 0:  # charge at the upper limit: the cycler skips to rest
-                    cur[a:b] = 0.0
-                    limited += 1
+            new = step(n, cur[a], sol)
+            vs, got = samples(new, n)
+            over = np.flatnonzero(vs >= self.v_max) if cur[a] < 0 else np.zeros(0, int)
+            if over.size:  # the cycler's upper limit: the charge step ends there, the cell rests
+                k = int(over[0])
+                limited += 1
+                cur[a + k:b] = 0.0
+                if k == 0:
                     continue
-                return v[:a], cur[:a], "event at the start of a step: " + str(e).split(" are ")[0], limited
+                new = step(k, cur[a], sol)
+                vs, got = samples(new, k)
+                b = a + k
             sol = new
-            seg = sol.sub_solutions[-1] if getattr(sol, "sub_solutions", None) else sol
-            ts = seg.t - seg.t[0]
-            vs = np.asarray(seg["Voltage [V]"].entries)
-            k = np.arange(n) * dt_s
-            got = int(np.count_nonzero(k <= ts[-1] + 1e-9))
-            v[a:a + got] = np.interp(k[:got], ts, vs)
+            v[a:a + got] = vs
             if str(sol.termination).startswith("event"):
-                if cur[a] < 0 and got < n:  # upper limit during a charge step: rest for the rest of it
-                    cur[a + got:b] = 0.0
-                    limited += 1
-                    a += got
-                    continue
                 return v[: a + got], cur[: a + got], str(sol.termination), limited
             a = b
         return v, cur, None, limited
