@@ -109,9 +109,8 @@ def time_split(
             model = refine(model, heads, ocv, max_steps=refine_steps).model
     rows = []
     for t, h in zip(fit_tests, heads):
-        hs = simulate(model, trim(h, knee(h, ocv)), ocv, extrapolate=True)
         hh = trim(h, knee(h, ocv))
-        fit_rms = _rms(np.asarray(hs.voltage_v) - hh.voltage_v)
+        fit_rms = _rms(np.asarray(simulate(model, hh, ocv, extrapolate=True).voltage_v) - hh.voltage_v)
         rows.append(_score(model, t, ocv, float(h.time_s[-1]), fit_rms))
     return rows, model
 
