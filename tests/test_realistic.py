@@ -216,3 +216,23 @@ def test_dfn_campaign_fits_with_defaults_and_models_are_physical(dfn_campaign):
     # the paper's M1 figures for real A123 data at 25-35 degC are 8-13 mV; a DFN cell is no harder
     assert by["step_30C.csv"] < 12.0 and by["step_10C.csv"] < 25.0
     assert by["pulse_30C.csv"] < 3 * by["step_30C.csv"]
+
+
+def test_time_split_and_leave_one_temperature_out_on_a_known_cell():
+    from lpvjax.holdout import leave_one_temperature_out, time_split
+
+    c = lpvjax.synthetic.make_campaign((15.0, 25.0, 35.0), validate_temperatures=(), seed=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rows, model = time_split(c, 0.6, order=2)
+        loto = leave_one_temperature_out(c, order=2)
+    assert [r.file for r in rows] == ["step_15C.csv", "step_25C.csv", "step_35C.csv"]
+    for r in rows:
+        # fitted part at the 1 mV noise floor; the rest reaches SoC the fit never saw
+        assert r.fit_rms_mv < 1.5 and r.extrapolated_soc and np.isfinite(r.heldout_rms_mv)
+        assert r.heldout_rms_mv > r.fit_rms_mv
+    assert model.soc_range[0] > 0.3  # fitted on the first 60 % only
+    # 25 degC held out and predicted through the Arrhenius interpolation of the truth's own class
+    assert [r.file for r in loto] == ["step_25C.csv"] and loto[0].heldout_rms_mv < 5.0
+    with pytest.raises(LpvjaxError, match="fraction"):
+        time_split(c, 1.5)
