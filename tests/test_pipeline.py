@@ -51,11 +51,13 @@ def test_default_knots_need_both_directions():
 def test_fit_campaign_common_order_and_validation():
     c = make_campaign(temperatures=(15.0, 35.0), seed=5)
     fit = fit_campaign(c, order=None, max_order=4)
-    assert fit.order in (1, 2, 3, 4) and len(fit.order_votes) == 2
+    # the cell has two RC branches (15 s and 120 s at 25 degC): the singular values find both
+    assert fit.order == 2 and len(fit.order_votes) == 2
     assert all(r.model.order == fit.order for r in fit.isothermal)
     scores = validate_campaign(fit.model, c)
     assert [s.file for s in scores] == ["step_15C.csv", "step_35C.csv", "pulse_15C.csv", "pulse_35C.csv"]
-    assert all(np.isfinite(s.rms_mv) and s.rms_mv_soc_5_95 <= s.rms_mv * 1.5 for s in scores)
+    # its own model class: every test, fit or held out, at the 1 mV noise floor
+    assert all(0.8 < s.rms_mv < 1.3 and s.rms_mv_soc_5_95 <= s.rms_mv * 1.5 for s in scores), scores
     no_fit = eqx.tree_at(lambda x: x.tests, c, c.select(role="validate"))
     with pytest.raises(LpvjaxError, match="no dataset with role 'fit'"):
         fit_campaign(no_fit)

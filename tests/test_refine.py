@@ -101,7 +101,8 @@ def test_unconverged_solve_keeps_best_and_says_so():
     start = _perturbed(truth)
     res = refine(start, tests, OCV, max_steps=2)
     assert res.status == "max-steps" and res.n_steps == 2 and not res.converged
-    assert res.cost_after <= res.cost_before  # LM only accepts improving steps
+    # two LM steps from a perturbed start make real progress (not only the fallback's "no worse")
+    assert res.cost_after < 0.9 * res.cost_before
 
 
 def test_refine_bad_input():
