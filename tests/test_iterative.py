@@ -41,8 +41,10 @@ def test_recovers_direction_dependent_pole(direction_test):
 def test_plain_picard_oscillation_is_reported(direction_test):
     res = identify_iterative([direction_test], OCV, [0.5], order=1, relaxation=1.0, max_iterations=12)
     assert res.status == "oscillating" and "oscillates" in res.message
-    # the best iterate is returned, never worse than the start
-    assert res.rms_mv.min() <= res.rms_mv[0]
+    # the error history goes up and down (measured: 1.56, 2.19, 1.11, 1.94, 1.19 mV), and the
+    # best iterate, which is returned, is well below the LTI start
+    assert np.any(np.diff(res.rms_mv) > 0) and np.any(np.diff(res.rms_mv) < 0)
+    assert res.rms_mv.min() < 0.8 * res.rms_mv[0]
 
 
 def test_unstable_iterate_is_rejected(direction_test, monkeypatch):
