@@ -812,7 +812,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--block-rows", type=_at_least(1), default=40, help="subspace block rows i (default 40)")
     f.add_argument("--method", choices=("n4sid", "moesp"), default="n4sid", help="subspace method (default n4sid)")
     f.add_argument("--stabilise", action="store_true",
-                   help="move eigenvalues outside (0, 1) inside and refit B, D (data with SoC drift)")
+                   help="kept for scripts: the default identification already bounds every mode to time "
+                        "constants in [period/5, a quarter of the longest test] and keeps resistances positive "
+                        "(lpvjax.physical), so this adds nothing")
     f.add_argument("--refine", action="store_true", help="refine all temperatures jointly after identification")
     f.add_argument("--max-steps", type=_at_least(1), default=100, help="Levenberg-Marquardt step budget for --refine")
     f.add_argument("-o", "--output", metavar="MODEL_JSON", required=True,
