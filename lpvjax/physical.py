@@ -152,6 +152,7 @@ def fit_standard_form(
     S = np.zeros((p, p))
     r = np.zeros(p)
     yy = 0.0
+    schur = []  # per test (G_px, G_xx^+, h_x): the initial state follows from the gains
     for mu, y in data:
         N = y.size
         # regressors: column (k, j) = -filter_lam_k(mu_j), then D columns mu_j
@@ -164,6 +165,7 @@ def fit_standard_form(
         S += g_pp - g_px @ gi @ g_px.T
         r += h_p - g_px @ (gi @ h_x)
         yy += float(y @ y - h_x @ gi @ h_x)
+        schur.append((g_px, gi, h_x))
     # sign so that every bounded variable is a resistance-like positive quantity
     sign = np.concatenate([np.repeat(1.0 / (1.0 - lam), m), -np.ones(m)])
     # node value v = w / sign: b = R (1 - lam) for branches, D = -R0; w are resistances (ohm)
@@ -202,12 +204,6 @@ def fit_standard_form(
     B = coef[: n * m].reshape(n, m)
     D = coef[n * m :].reshape(1, m)
     sse = float(yy - 2 * r @ v + v @ S @ v)
-    # initial states of each test for the chosen gains
-    x0s = []
-    for mu, y in data:
-        N = y.size
-        filt = linear_recurrence(lam[:, None, None], np.broadcast_to(mu.T[None], (n, m, N)))[..., :-1]
-        pred = -np.einsum("knt,kn->t", filt, B) + mu @ D[0]
-        xcol = -(lam[None, :] ** np.arange(N)[:, None])
-        x0s.append(np.linalg.lstsq(xcol, y - pred, rcond=1e-13)[0])
+    # initial states of each test for the chosen gains: x0 = G_xx^+ (h_x - G_px^T v)
+    x0s = [gi @ (h_x - g_px.T @ v) for g_px, gi, h_x in schur]
     return StandardFit(B, D, np.stack(x0s), moved, sse)
