@@ -28,7 +28,8 @@ from .errors import LpvjaxError
 from .ocv import OCVTable
 from .scheduling import check_excitation, scheduling_input, spline_design, validate_knots
 from ._lti import simulate_lti
-from .standard_form import to_standard_form
+from .physical import bound_eigenvalues, fit_standard_form
+from .standard_form import StandardForm, to_standard_form
 from .trim import knee, trim
 
 #: Default subspace block rows at a 1 s period.  The horizon must see the slow branch: on the
@@ -235,15 +236,12 @@ def _rms_mv(model_abcd, data: Sequence[Prepared]) -> float:
 
 def _identify_physical(data, knots, period, *, order, max_order, block_rows, method, order_rule, max_tau_s):
     """Order search and physical fit (see ``identify_isothermal(physical=True)``)."""
-    from .physical import bound_eigenvalues, fit_standard_form
-    from .standard_form import StandardForm
-
     us, ys = [p.mu for p in data], [p.y[:, None] for p in data]
     # A and C by shift invariance: with this weighting N4SID's A, C equal PO-MOESP's to rounding
     # (lpvjax.subspace), and the search over orders costs one small least squares per order
     proj = subspace.projection(us, ys, block_rows=block_rows, method="moesp")
     sv = proj.singular_values
-    nmax = (block_rows - 1)
+    nmax = block_rows - 1  # (block_rows - 1) * l with one output
     n0 = order if order is not None else subspace.choose_order(sv, rule=order_rule, max_order=min(max_order, nmax))
     longest = max(p.test.duration_s for p in data)
     tau_max = float(max_tau_s) if max_tau_s is not None else TAU_MAX_FRACTION * longest
