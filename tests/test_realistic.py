@@ -200,6 +200,18 @@ def dfn_campaign():
         return make_physics_campaign(protocols=protocols, seed=11, dt_s=1.0)
 
 
+def test_physics_campaign_bad_settings_name_the_fix():
+    pytest.importorskip("pybamm")
+    from lpvjax.synthetic.dfn import PhysicsCampaignError, Protocol, make_physics_campaign
+
+    with pytest.raises(PhysicsCampaignError, match="'NoSuchCell' is not a PyBaMM parameter set"):
+        make_physics_campaign(parameter_set="NoSuchCell")
+    with pytest.raises(PhysicsCampaignError, match="protocol kind 'walk'"):
+        make_physics_campaign(protocols=(Protocol("walk", (25.0,)),))
+    with pytest.raises(PhysicsCampaignError, match="noise levels"):
+        make_physics_campaign(voltage_noise_v=-1.0)
+
+
 @pytest.mark.slow
 def test_dfn_campaign_fits_with_defaults_and_models_are_physical(dfn_campaign):
     c = dfn_campaign

@@ -128,7 +128,12 @@ def _profile(kind: str, capacity_ah: float, seed: int, dt_s: float, options: dic
 def _parameter_values(parameter_set: str, variant: str | None, hysteresis_v: float, entropic_v_per_k: float):
     import pybamm
 
-    pv = pybamm.ParameterValues(parameter_set).copy()
+    try:
+        pv = pybamm.ParameterValues(parameter_set).copy()
+    except Exception:  # noqa: BLE001 - PyBaMM raises several types for an unknown set
+        raise PhysicsCampaignError(
+            f"parameter_set {parameter_set!r} is not a PyBaMM parameter set; use e.g. one of {sorted(CELLS)}."
+        ) from None
     options: dict = {}
     if variant == "hysteresis":
         u = pv["Positive electrode OCP [V]"]
