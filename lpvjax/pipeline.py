@@ -16,16 +16,15 @@ import equinox as eqx
 import numpy as np
 
 from .campaign import Campaign
+from .coverage import KNOT_MARGIN, REST_C_RATE, Coverage, excited_range, expand_knots, identifiable_knots, tie_uncovered
 from .data import Test
 from .errors import LpvjaxError
 from .isothermal import DEFAULT_BLOCK_ROWS, IsothermalResult, identify_isothermal
 from .model import LPVModel, check_temperatures, from_isothermal
 from .ocv import OCVTable
+from .scheduling import validate_knots
 from .simulate import simulate
 from .trim import Knee, knee, trim
-
-#: Currents below this C-rate are rest (sensor noise) when placing the default knots.
-REST_C_RATE = 0.01
 
 DEFAULT_KNOTS = tuple(np.round(np.arange(0.1, 0.95, 0.1), 10))
 
@@ -40,42 +39,28 @@ def campaign_ocv(campaign: Campaign) -> OCVTable:
     return campaign.ocv
 
 
-def default_knots(tests: Sequence[Test], margin: float = 0.02) -> np.ndarray:
-    """The paper's knots every 10 % SoC that every temperature's fit tests can identify.
+def default_knots(tests: Sequence[Test], margin: float = KNOT_MARGIN) -> np.ndarray:
+    """The paper's knots every 10 % SoC that the fit tests of *some* temperature can identify.
 
-    A knot must lie below the highest SoC reached in *each* current direction
-    (currents above C/100: noise at rest does not count) at every temperature
-    (by ``margin``); of the
-    knots at or below the lowest SoC only the highest is kept (below the data
-    the others would be collinear with it).
+    At each temperature a knot must lie below the highest SoC reached in each
+    current direction (currents above C/100: noise at rest does not count) by
+    ``margin``; of the knots at or below the lowest SoC only the highest is
+    kept (below the data the others would be collinear with it)
+    (:func:`lpvjax.coverage.identifiable_knots`).  The campaign's knots are the
+    union over temperatures; :func:`fit_campaign` identifies each temperature
+    on its own subset of them.
     """
-    from .data import soc
-
-    by_temp: dict[float, list[tuple[np.ndarray, np.ndarray]]] = {}
+    by_temp: dict[float, list[Test]] = {}
     for t in tests:
-        # a direction counts where the current exceeds C/100: sensor noise at rest is no excitation
-        live = np.abs(t.current_a) > REST_C_RATE * t.capacity_ah
-        by_temp.setdefault(t.temperature_c, []).append((soc(t)[live], t.current_a[live]))
-    # the SoC range in which *both* directions were exercised, at every temperature
-    ranges = []
-    for pairs in by_temp.values():
-        for sign in (1.0, -1.0):
-            zs = np.concatenate([z[np.sign(i) == sign] for z, i in pairs])
-            if zs.size == 0:
-                raise LpvjaxError(
-                    f"the fit tests at {next(k for k, v in by_temp.items() if v is pairs):g} degC never "
-                    f"{'discharge' if sign > 0 else 'charge'}; the direction-split model needs both."
-                )
-            ranges.append((float(zs.min()), float(zs.max())))
-    lo = max(r[0] for r in ranges)
-    hi = min(r[1] for r in ranges)
-    knots = np.array([k for k in DEFAULT_KNOTS if k < hi - margin])
-    under = knots[knots <= lo + 1e-9]
-    knots = knots[knots >= (under.max() if under.size else -np.inf)]
+        by_temp.setdefault(t.temperature_c, []).append(t)
+    sets = [identifiable_knots(np.asarray(DEFAULT_KNOTS), excited_range(ts), margin) for ts in by_temp.values()]
+    knots = np.unique(np.concatenate(sets)) if sets else np.empty(0)
     if knots.size == 0:
+        ranges = ", ".join(f"{temp:g} degC: {lo:.3f}-{hi:.3f}" for temp, (lo, hi) in
+                           ((temp, excited_range(ts)) for temp, ts in by_temp.items()))
         raise LpvjaxError(
-            f"the fit tests cover SoC only [{lo:.3f}, {hi:.3f}] at some temperature, too little for any "
-            "default knot; pass soc_knots explicitly."
+            f"the fit tests cover too little SoC for any default knot (SoC range exercised in both "
+            f"directions: {ranges}); pass soc_knots explicitly."
         )
     return knots
 
@@ -86,13 +71,18 @@ def _is_rc(model) -> bool:
 
 
 class CampaignFit(eqx.Module):
-    """Result of :func:`fit_campaign`: the LPV model and the isothermal results."""
+    """Result of :func:`fit_campaign`: the LPV model and the isothermal results.
+
+    ``knees`` are the end-of-discharge trims; ``coverage`` says, per temperature, which of
+    the campaign's knots its data identified and how the others were filled in.
+    """
 
     model: LPVModel
     isothermal: tuple[IsothermalResult, ...]
     order: int = eqx.field(static=True)
     order_votes: tuple[tuple[float, int], ...] = eqx.field(static=True)
     knees: tuple[Knee, ...] = eqx.field(static=True, default=())
+    coverage: tuple[Coverage, ...] = eqx.field(static=True, default=())
 
 
 def fit_campaign(
@@ -119,7 +109,10 @@ def fit_campaign(
     with it.  Where that order gives no RC reading at some temperature
     (complex, non-positive or unstable eigenvalues, as the paper met), the
     order is lowered step by step, and each step is reported.  ``soc_knots`` default to every
-    10 % inside the SoC range that all temperatures cover.  ``stabilise`` moves real
+    10 % SoC that some temperature's data identify (:func:`default_knots`); each temperature
+    is identified on the knots its own fit tests excite and written back on all of them, with
+    the resistances' SoC shape below its data borrowed from the nearest temperature
+    (:mod:`lpvjax.coverage`; reported in ``CampaignFit.coverage``).  ``stabilise`` moves real
     eigenvalues outside (0, 1) inside at every temperature (see
     :func:`lpvjax.subspace.identify`), for data with SoC drift.  ``physical``,
     ``max_tau_s``: see :func:`~lpvjax.isothermal.identify_isothermal` (every isothermal
@@ -139,17 +132,22 @@ def fit_campaign(
         fit_tests = tuple(trim(t, k) for t, k in zip(fit_tests, found))
         for k in knees:
             say(k.describe())
-    knots = np.asarray(soc_knots, float) if soc_knots is not None else default_knots(fit_tests)
+    knots = validate_knots(soc_knots) if soc_knots is not None else default_knots(fit_tests)
 
     def select(temp: float) -> tuple[Test, ...]:
         return tuple(t for t in fit_tests if abs(t.temperature_c - temp) < 1e-9)
 
     temps = sorted({t.temperature_c for t in fit_tests})
+    # each temperature is identified on the knots its data excite (cold tests stop early)
+    covered = {temp: excited_range(select(temp)) for temp in temps}
+    used = {temp: identifiable_knots(knots, covered[temp]) for temp in temps}
+    if soc_knots is not None:
+        _check_some_temperature_identifies(knots, used, covered)
     results: dict[float, IsothermalResult] = {}
     for temp in temps:
         say(f"identifying {temp:g} degC ...")
         results[temp] = identify_isothermal(
-            select(temp), ocv, knots, order=order,
+            select(temp), ocv, used[temp], order=order,
             max_order=max_order, block_rows=block_rows, method=method, period_s=period_s, order_rule=order_rule,
             stabilise=stabilise, physical=physical, max_tau_s=max_tau_s, trim_knee=False,
         )
@@ -163,7 +161,7 @@ def fit_campaign(
                 continue
             say(f"identifying {temp:g} degC with the common order {o} ...")
             out[temp] = identify_isothermal(
-                select(temp), ocv, knots, order=o,
+                select(temp), ocv, used[temp], order=o,
                 max_order=max_order, block_rows=block_rows, method=method, period_s=period_s,
                 stabilise=stabilise, physical=physical, max_tau_s=max_tau_s, trim_knee=False,
             )
@@ -189,10 +187,47 @@ def fit_campaign(
             common -= 1
     else:
         common = order
-    iso = tuple(results[t] for t in temps)
+    iso, coverage = _on_campaign_knots([results[t] for t in temps], [used[t] for t in temps], knots,
+                                       [covered[t] for t in temps])
+    for c in coverage:
+        if c.dropped:
+            say(c.describe())
     model = from_isothermal([r.model for r in iso])
     check_temperature_labels(model, campaign)
-    return CampaignFit(model, iso, int(common), votes, knees)
+    return CampaignFit(model, iso, int(common), votes, knees, coverage)
+
+
+def _check_some_temperature_identifies(knots: np.ndarray, used: dict, covered: dict) -> None:
+    """Explicit ``soc_knots`` that no temperature's fit tests can identify are an error naming them."""
+    ids = np.concatenate([np.asarray(u) for u in used.values()])
+    lost = [float(k) for k in knots if not np.any(np.isclose(ids, k))]
+    if not lost:
+        return
+    zmax = max(hi for _, hi in covered.values())
+    ranges = ", ".join(f"{t:g} degC: {lo:.3f}-{hi:.3f}" for t, (lo, hi) in sorted(covered.items()))
+    where = (f"at or above the highest SoC that both directions reach ({zmax:.3f}, less {KNOT_MARGIN:g})"
+             if all(k >= zmax - KNOT_MARGIN for k in lost) else "outside every temperature's data, or collinear "
+             "with a lower knot below the data")
+    raise LpvjaxError(
+        f"soc_knots {lost} lie {where}, so no temperature's fit tests can identify them (SoC range exercised in "
+        f"both directions: {ranges}). Remove them, or choose knots inside those ranges."
+    )
+
+
+def _on_campaign_knots(
+    results: Sequence[IsothermalResult], used: Sequence[np.ndarray], knots: np.ndarray,
+    covered: Sequence[tuple[float, float]],
+) -> tuple[tuple[IsothermalResult, ...], tuple[Coverage, ...]]:
+    """Every isothermal model written on the campaign ``knots``, tied below its data (:mod:`lpvjax.coverage`)."""
+    models = [expand_knots(r.model, knots) for r in results]
+    models, ties = tie_uncovered(models, used)
+    coverage = tuple(
+        Coverage(float(r.model.temperature_c), (float(c[0]), float(c[1])), tuple(float(k) for k in u),
+                 tuple(float(k) for k in knots if not np.any(np.isclose(u, k))), tied_to, nodes)
+        for r, u, c, (tied_to, nodes) in zip(results, used, covered, ties)
+    )
+    iso = tuple(eqx.tree_at(lambda x: x.model, r, m) for r, m in zip(results, models))
+    return iso, coverage
 
 
 #: R0 rising with temperature by more than this factor between neighbouring temperatures is suspicious.

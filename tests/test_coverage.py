@@ -1,0 +1,78 @@
+"""SoC coverage that shrinks with temperature: per-temperature knots, tied below the data."""
+
+import numpy as np
+import pytest
+
+import equinox as eqx
+from lpvjax.coverage import expand_knots, identifiable_knots
+from lpvjax.data import make_test, soc
+from lpvjax.errors import LpvjaxError
+from lpvjax.pipeline import default_knots, fit_campaign, validate_campaign
+from lpvjax.synthetic import a123_like_params, make_campaign, true_parameters
+
+TEMPS = (5.0, 25.0)
+
+
+def _cut_below(test, z_stop):
+    """The test up to the first sample whose SoC falls below ``z_stop`` (a cycler's early cut-off)."""
+    k = int(np.argmax(soc(test) < z_stop))
+    return make_test(test.time_s[:k], test.current_a[:k], test.voltage_v[:k], temperature_c=test.temperature_c,
+                     initial_soc=test.initial_soc, capacity_ah=test.capacity_ah,
+                     coulombic_efficiency=test.coulombic_efficiency, role=test.role, source=test.source)
+
+
+@pytest.fixture(scope="module")
+def cold_stops_early():
+    c = make_campaign(temperatures=TEMPS, seed=11, validate_temperatures=())
+    tests = tuple(_cut_below(t, 0.5) if t.temperature_c == 5.0 else t for t in c.tests)
+    return eqx.tree_at(lambda x: x.tests, c, tests)
+
+
+def test_identifiable_knots():
+    knots = np.round(np.arange(0.1, 0.95, 0.1), 10)
+    assert identifiable_knots(knots, (0.49, 0.95)).tolist() == [0.4, 0.5, 0.6, 0.7, 0.8, 0.9]
+    assert identifiable_knots(knots, (0.05, 0.85)).tolist() == [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8]
+    assert identifiable_knots(knots, (0.95, 0.99)).tolist() == [0.9]
+
+
+def test_cold_temperature_with_half_the_soc_range(cold_stops_early):
+    c = cold_stops_early
+    knots = default_knots(c.select(role="fit"))
+    assert knots.tolist() == [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8]  # from 25 degC; 5 degC alone gives 0.4-0.8
+    fit = fit_campaign(c, order=2)
+    cov = {x.temperature_c: x for x in fit.coverage}
+    assert cov[25.0].dropped == () and cov[25.0].tied_to_c is None
+    cold = cov[5.0]
+    lo = cold.knots[0]  # the highest knot at or below the lowest SoC both directions reached
+    assert lo in (0.4, 0.5) and lo <= cold.soc_range[0] < lo + 0.1 and cold.soc_range[0] > 0.45
+    assert cold.knots == tuple(k for k in knots if k >= lo) and cold.dropped == tuple(k for k in knots if k < lo)
+    assert cold.tied_to_c == 25.0 and cold.tied_nodes == cold.dropped
+    assert f"knots {', '.join(f'{k:g}' for k in cold.dropped)} are not identified" in cold.describe()
+    # both temperatures fit their own data at the 1 mV noise floor
+    scores = validate_campaign(fit.model, c, roles=("fit",))
+    assert all(s.rms_mv < 1.5 for s in scores), scores
+    # below its data the cold temperature's R0 takes 25 degC's SoC shape: the synthetic cell's
+    # shape is the same at every temperature, so the tie recovers the truth there
+    params = a123_like_params(TEMPS)
+    z = np.array([0.15, 0.25, 0.45, 0.7])
+    truth = true_parameters(params, 5.0, z)
+    r0, _, _ = fit.model.resistances(z, 5.0, 1)
+    assert np.allclose(np.asarray(r0), truth.r0_discharge_ohm, rtol=0.08), (np.asarray(r0), truth.r0_discharge_ohm)
+    # no resistance is negative anywhere, so Arrhenius interpolation holds
+    assert fit.model.interpolation == "arrhenius"
+
+
+def test_expand_knots_keeps_the_function(cold_stops_early):
+    fit = fit_campaign(cold_stops_early, order=2, soc_knots=[0.3, 0.6])
+    m = fit.isothermal[1].model  # 25 degC, all knots used
+    wide = expand_knots(m, np.array([0.2, 0.3, 0.45, 0.6, 0.8]))
+    from lpvjax.scheduling import spline_design
+
+    z = np.linspace(0.0, 1.0, 41)
+    for d in range(2):
+        s1, w1 = 3, 6
+        narrow = spline_design(z, np.array([0.3, 0.6])) @ np.asarray(m.D[0, d * s1 : (d + 1) * s1])
+        wider = spline_design(z, wide.knots) @ np.asarray(wide.D[0, d * w1 : (d + 1) * w1])
+        assert np.allclose(narrow, wider)
+    with pytest.raises(LpvjaxError, match="not a subset"):
+        expand_knots(m, np.array([0.2, 0.6]))
