@@ -300,11 +300,81 @@ _SCORE_REASONS = {
 }
 
 
+def _fraction(text: str) -> float:
+    """argparse type: the fitted share of each test for --time-split, in [0.05, 0.95]."""
+    try:
+        x = float(text)
+    except ValueError:
+        x = float("nan")
+    if not 0.05 <= x <= 0.95:
+        raise argparse.ArgumentTypeError(f"{text[:20]!r}: give the fitted share of each test, in [0.05, 0.95] (e.g. 0.6)")
+    return x
+
+
+def _cmd_holdout(args) -> int:
+    """``validate --time-split F`` / ``--leave-one-temperature-out``: fit here, score held-out data."""
+    from .campaign import load_campaign
+    from .errors import LpvjaxError
+    from .holdout import leave_one_temperature_out, time_split
+    from .serialization import json_safe
+
+    if args.campaign is not None:
+        raise LpvjaxError(
+            f"lpvjax validate: with --time-split or --leave-one-temperature-out give only the campaign folder (the "
+            f"model is fitted on the kept data here), not {args.model!r} and {args.campaign!r}."
+        )
+    if args.extrapolate:
+        raise LpvjaxError("lpvjax validate: held-out scoring always simulates the held-out data as they come "
+                          "(extrapolation is flagged per test); drop --extrapolate.")
+    campaign = load_campaign(args.model, allow_outside=args.allow_outside, progress=_say)
+    if args.leave_one_temperature_out:
+        what = "leave one temperature out"
+        rows = leave_one_temperature_out(campaign, progress=_say)
+    else:
+        what = f"time split {args.time_split:g}"
+        rows, _ = time_split(campaign, args.time_split, refine_steps=args.refine_steps, progress=_say)
+    if args.json:
+        doc = json_safe({"holdout": what, "tests": [r.as_dict() for r in rows]}, _HOLDOUT_REASONS)
+        print(json.dumps(doc, indent=1, allow_nan=False))
+    else:
+        def mv(x: float) -> str:
+            return f"{x:.2f}" if np.isfinite(x) else "-"
+
+        _say(f"{what}: " + ("each interior temperature's tests scored by a model fitted without that temperature"
+                            if args.leave_one_temperature_out else
+                            f"fitted on the first {args.time_split:.0%} of each fit test, scored on the rest"))
+        _print_table(
+            [[r.file, f"{r.temperature_c:g}", mv(r.fit_rms_mv), mv(r.heldout_rms_mv), mv(r.heldout_rms_mv_soc_5_95),
+              "yes" if r.extrapolated_soc else "no"] for r in rows],
+            ["file", "T/degC", "fit RMS/mV", "held-out RMS/mV", "held-out 5-95% SoC/mV", "SoC outside fit"],
+        )
+    bad = [r.file for r in rows if not np.isfinite(r.heldout_rms_mv)]
+    if bad:
+        _say(f"lpvjax validate: failed: the held-out simulation of {', '.join(bad)} is not finite.")
+        return EXIT_FAILED
+    return EXIT_OK
+
+
+#: Why a held-out score can be null in ``validate --time-split --json``.
+_HOLDOUT_REASONS = {
+    "fit_rms_mv": "no fitted part (leave-one-temperature-out), or the simulated voltage is not finite",
+    "heldout_rms_mv": "the simulated voltage is not finite",
+    "heldout_rms_mv_soc_5_95": "no held-out sample has SoC in 5..95 %, or the simulated voltage is not finite",
+}
+
+
 def cmd_validate(args) -> int:
     from .campaign import load_campaign
     from .pipeline import validate_campaign
     from .serialization import json_safe, load_model
 
+    if args.time_split is not None or args.leave_one_temperature_out:
+        return _cmd_holdout(args)
+    if args.campaign is None:
+        from .errors import LpvjaxError
+
+        raise LpvjaxError("lpvjax validate: give a model file and a campaign folder (or only a campaign folder "
+                          "with --time-split F or --leave-one-temperature-out).")
     model, meta = load_model(args.model)
     campaign = load_campaign(args.campaign, allow_outside=args.allow_outside, progress=_say)
     _warn_capacity(meta, campaign, args.model)
@@ -829,9 +899,20 @@ def build_parser() -> argparse.ArgumentParser:
         "SoC 5-95 %.",
         "lpvjax validate model.json data/my_cell",
         "lpvjax validate model.json data/my_cell --json > scores.json",
+        "lpvjax validate --time-split 0.6 data/my_cell       # fit on 60 %% of each test, score the rest",
+        "lpvjax validate --leave-one-temperature-out data/my_cell",
     )
-    v.add_argument("model", help="model file written by lpvjax fit")
-    v.add_argument("campaign", help="campaign folder")
+    v.add_argument("model", help="model file written by lpvjax fit (with --time-split or "
+                                 "--leave-one-temperature-out: the campaign folder, fitted here)")
+    v.add_argument("campaign", nargs="?", help="campaign folder")
+    h = v.add_mutually_exclusive_group()
+    h.add_argument("--time-split", type=_fraction, metavar="F", default=None,
+                   help="held-out check: fit (default identification) on the first share F of every fit test and "
+                        "score each test's rest, open loop from the state at the split")
+    h.add_argument("--leave-one-temperature-out", action="store_true",
+                   help="held-out check: for each interior temperature, fit on the others and score its tests")
+    v.add_argument("--refine-steps", type=_at_least(0), default=0,
+                   help="with --time-split: refine on the fitted parts for up to this many steps (default 0)")
     v.add_argument("--json", action="store_true", help="print JSON instead of a table")
     v.add_argument("--extrapolate", action="store_true",
                    help="allow temperatures and SoC outside the model's identified range")

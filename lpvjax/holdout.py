@@ -18,9 +18,10 @@ Both return :class:`HoldoutRow` records (RMS in mV, whole and over SoC 5-95 %).
 
 from __future__ import annotations
 
+
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -51,6 +52,10 @@ class HoldoutRow:
     heldout_rms_mv: float
     heldout_rms_mv_soc_5_95: float
     extrapolated_soc: bool
+
+    def as_dict(self) -> dict:
+        """The row as a JSON-ready dict (field name -> value)."""
+        return asdict(self)
 
 
 def _head(test: Test, fraction: float) -> Test:

@@ -197,3 +197,22 @@ def test_rms_table():
     assert vb == pytest.approx(np.sqrt((9 + 16) / 2)) and va == pytest.approx(vb / 2)  # quadratic mean
     assert rms_table(before, after, [25.0, 45.0])[1] == (45.0, None, None, None, None)
     assert rms_table(before, after, [5.0], field="rms_mv_soc_5_95")[0][1:3] == (2.5, 1.5)
+
+
+def test_validate_time_split(small_campaign, tmp_path, capsys):
+    assert main(["validate", "--time-split", "0.6", str(small_campaign), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["holdout"] == "time split 0.6"
+    rows = {r["file"]: r for r in doc["tests"]}
+    assert set(rows) == {"step_15C.csv", "step_35C.csv"}
+    for r in rows.values():
+        # its own model class with 1 mV noise: the fitted 60 % sit at the noise floor; the step test
+        # runs 90 % -> 10 % SoC, so the held-out rest lies below the fitted SoC range (flagged) and
+        # the spline is extrapolated there: a few mV, not the noise floor
+        assert 0.5 < r["fit_rms_mv"] < 1.5 and r["extrapolated_soc"], r
+        assert r["fit_rms_mv"] < r["heldout_rms_mv"] < 10.0, r
+    assert main(["validate", "--time-split", "0.6", str(tmp_path / "m.json"), str(small_campaign)]) == 2
+    assert "give only the campaign folder" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["validate", "--time-split", "1.2", str(small_campaign)])
+    assert e.value.code == 2 and "in [0.05, 0.95]" in capsys.readouterr().err
