@@ -16,7 +16,7 @@ from lpvjax.isothermal import equivalent_circuit
 from lpvjax.localise import localise, residual_record
 from lpvjax.pipeline import campaign_ocv, fit_campaign, validate_campaign
 from lpvjax.simulate import simulate
-from lpvjax.synthetic import make_campaign
+from lpvjax.synthetic import a123_like_params, make_campaign, true_parameters
 
 
 @pytest.fixture(scope="module")
@@ -32,10 +32,30 @@ def scores(setup):
     return validate_campaign(fit.model, c)
 
 
-@eqx.filter_jit
 def _model_r0(model, z, temperature_c):
-    """R0 (ohm) from LPVModel.resistances, (2, ...) for charge and discharge (jitted: eager costs seconds)."""
-    return jnp.stack([model.resistances(z, temperature_c, d)[0] for d in (0, 1)])
+    """R0 (ohm), (2, ...) for charge and discharge: a plain NumPy oracle of the model's definition.
+
+    Written from LPVModel's docstring, independently of the package: at each SoC node
+    (the knots and SoC 1) log R0 is linear in 1/T (kelvin) between the two neighbouring
+    grid temperatures; in SoC the spline is linear between the nodes (and, below the
+    first knot, constant: ``c_0 + sum_j c_j max(z - rho_j, 0)``).
+    """
+    assert model.interpolation == "arrhenius"
+    grid = np.asarray(model.temperatures_c, float)
+    knots = np.asarray(model.knots, float)
+    coef = np.asarray(model.r0_coef, float)  # (n_T, 2, s+1)
+    nodes = np.concatenate([knots, [1.0]])
+    at_nodes = np.stack([[c[0] + np.array([np.sum(c[1:] * np.maximum(v - knots, 0.0)) for v in nodes])
+                          for c in coef[t]] for t in range(grid.size)])  # (n_T, 2, s+1)
+    z, temp = np.broadcast_arrays(np.asarray(z, float), np.asarray(temperature_c, float))
+    out = np.empty((2,) + z.shape)
+    for idx in np.ndindex(z.shape):
+        k = int(np.clip(np.searchsorted(grid, temp[idx], side="right") - 1, 0, grid.size - 2))
+        w = (1 / (temp[idx] + 273.15) - 1 / (grid[k] + 273.15)) / (1 / (grid[k + 1] + 273.15) - 1 / (grid[k] + 273.15))
+        vals = np.exp((1 - w) * np.log(at_nodes[k]) + w * np.log(at_nodes[k + 1]))  # (2, s+1)
+        for d in range(2):
+            out[(d,) + idx] = np.interp(z[idx], nodes, vals[d]) if z[idx] >= knots[0] else vals[d, 0]
+    return out
 
 
 @eqx.filter_jit
@@ -109,11 +129,15 @@ def test_r0_vs_soc_lpv_and_isothermal(setup):
     assert isinstance(fig, Figure) and len(fig.axes) == 1
     ax = fig.axes[0]
     assert "(mOhm)" in ax.get_ylabel() and "SoC (%)" == ax.get_xlabel() and "25" in ax.get_title()
-    expect = np.asarray(_model_r0(fit.model, jnp.asarray(z), jnp.asarray(25.0)))
+    expect = _model_r0(fit.model, z, 25.0)
     for d, name in enumerate(("charge", "discharge")):
         ln = _line(ax, name)
         np.testing.assert_allclose(ln.get_xdata(), 100.0 * z)
-        np.testing.assert_allclose(ln.get_ydata(), 1e3 * expect[d], rtol=1e-12)
+        np.testing.assert_allclose(ln.get_ydata(), 1e3 * expect[d], rtol=1e-9)
+    # and the curve is the synthetic cell's true R0 at 25 degC, between the fitted 15 and 35 degC
+    truth = true_parameters(a123_like_params((15.0, 35.0)), 25.0, z[10:91])
+    for d, true_r0 in enumerate((truth.r0_charge_ohm, truth.r0_discharge_ohm)):
+        np.testing.assert_allclose(expect[d, 10:91], true_r0, rtol=0.05)
     # at a grid temperature the LPV model and its isothermal model draw the same curve
     iso = fit.isothermal[1].model
     zs = np.linspace(0.05, 0.95, 19)
@@ -155,7 +179,7 @@ def test_r0_surface(setup):
         filled = [cs for cs in ax.collections if getattr(cs, "filled", False)]
         assert len(filled) == 1
         d = ("charge", "discharge").index(direction)
-        expect = 1e3 * np.asarray(_model_r0(m, jnp.asarray(z[None, :]), jnp.asarray(temps[:, None])))[d]
+        expect = 1e3 * _model_r0(m, z[None, :], temps[:, None])[d]
         np.testing.assert_allclose([filled[0].zmin, filled[0].zmax], [expect.min(), expect.max()], rtol=1e-9)
         np.testing.assert_allclose(_line(ax, "identified temperatures").get_ydata(), [15.0, 35.0])
         data[direction] = (filled[0].zmin, filled[0].zmax)
