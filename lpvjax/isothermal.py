@@ -27,7 +27,7 @@ from .data import Test, median_period, overvoltage, resample, soc
 from .errors import LpvjaxError
 from .ocv import OCVTable
 from .scheduling import check_excitation, scheduling_input, spline_design, validate_knots
-from ._lti import simulate_lti
+from ._lti import lti_outputs
 from .physical import bound_eigenvalues, fit_standard_form
 from .standard_form import StandardForm, to_standard_form
 from .trim import knee, trim
@@ -213,8 +213,7 @@ class IsothermalResult(eqx.Module):
 
 def simulate_prepared(model: IsothermalModel, prep: Prepared, x0=None) -> np.ndarray:
     """Simulated over-voltage (V) of ``model`` on prepared data ``prep``."""
-    y, _ = simulate_lti(model.A, model.B, model.C, model.D, prep.mu, x0)
-    return np.asarray(y[:, 0])
+    return lti_outputs(model.A, model.B, model.C, model.D, [prep.mu], None if x0 is None else [x0])[0][:, 0]
 
 
 #: The fastest time constant allowed, in sampling periods.
@@ -225,13 +224,9 @@ TAU_MAX_FRACTION = 0.25
 
 def _rms_mv(model_abcd, data: Sequence[Prepared]) -> float:
     """RMS (mV) over all tests of the open-loop simulation from a zero state."""
-    a, b, c, d = model_abcd
-    se, n = 0.0, 0
-    for p in data:
-        y, _ = simulate_lti(a, b, c, d, p.mu)
-        se += float(np.sum((np.asarray(y[:, 0]) - p.y) ** 2))
-        n += p.y.size
-    return 1e3 * float(np.sqrt(se / n))
+    ys = lti_outputs(*model_abcd, [p.mu for p in data])
+    se = sum(float(np.sum((y[:, 0] - p.y) ** 2)) for y, p in zip(ys, data))
+    return 1e3 * float(np.sqrt(se / sum(p.y.size for p in data)))
 
 
 def _identify_physical(data, knots, period, *, order, max_order, block_rows, method, order_rule, max_tau_s):
@@ -433,5 +428,6 @@ def identify_isothermal(
         notes=tuple(notes),
         soc_range=(min(float(p.z.min()) for p in data), max(float(p.z.max()) for p in data)),
     )
-    rms = np.array([1e3 * np.sqrt(np.mean((simulate_prepared(model, p) - p.y) ** 2)) for p in data])
+    sims = lti_outputs(model.A, model.B, model.C, model.D, [p.mu for p in data])
+    rms = np.array([1e3 * np.sqrt(np.mean((y[:, 0] - p.y) ** 2)) for y, p in zip(sims, data)])
     return IsothermalResult(model, rms, tuple(t.source for t in tests), res)
