@@ -180,13 +180,18 @@ def experiment_gram(acc, head, tail, g_in, *, b: int):
         g0[np.abs(pq)],
         jnp.swapaxes(g0[np.abs(pq)], -1, -2),
     )
-    # diagonal cumulative sums of Delta = O_tail - O_head
-    delta = o_tail - o_head
-
-    def shift_add(_, x):
-        return jnp.zeros_like(x).at[1:, 1:].set(x[:-1, :-1] + delta)
-
-    cum = lax.fori_loop(0, b - 1, shift_add, jnp.zeros((b, b, d, d), head.dtype))
+    # diagonal cumulative sums of Delta = O_tail - O_head: cum[p+1, q+1] = cum[p, q] + Delta[p, q].
+    # Sheared so that each diagonal q - p = k is a column, one cumsum does them all (a loop of
+    # b - 1 whole-array updates cost O(b^3 d^2) memory traffic, most of the Gram's time).
+    delta = jnp.pad(o_tail - o_head, ((1, 0), (1, 0), (0, 0), (0, 0)))  # E[p, q] = Delta[p-1, q-1]
+    p_idx = np.arange(b)[:, None]
+    k_idx = np.arange(-(b - 1), b)[None, :]
+    q_idx = p_idx + k_idx
+    inside = (q_idx >= 0) & (q_idx < b)
+    sheared = jnp.where(inside[..., None, None], delta[np.broadcast_to(p_idx, q_idx.shape), np.clip(q_idx, 0, b - 1)], 0.0)
+    diag_sum = jnp.cumsum(sheared, axis=0)  # (b, 2b-1, d, d): C[p, k] = cum[p, p + k]
+    qq = np.arange(b)[None, :]
+    cum = diag_sum[np.broadcast_to(p_idx, (b, b)), qq - p_idx + (b - 1)]
     g = (toep + cum).transpose(0, 2, 1, 3).reshape(b * d, b * d)
     return g_in + g, lag[0]
 

@@ -216,6 +216,8 @@ def simulate_prepared(model: IsothermalModel, prep: Prepared, x0=None) -> np.nda
     return lti_outputs(model.A, model.B, model.C, model.D, [prep.mu], None if x0 is None else [x0])[0][:, 0]
 
 
+#: Condition-number limit of the persistence-of-excitation check (see :func:`lpvjax.scheduling.check_excitation`).
+EXCITATION_CONDITION = 1e10
 #: The fastest time constant allowed, in sampling periods.
 TAU_MIN_PERIODS = 0.2
 #: Default slowest time constant, as a fraction of the longest test.
@@ -229,12 +231,13 @@ def _rms_mv(model_abcd, data: Sequence[Prepared]) -> float:
     return 1e3 * float(np.sqrt(se / sum(p.y.size for p in data)))
 
 
-def _identify_physical(data, knots, period, *, order, max_order, block_rows, method, order_rule, max_tau_s):
-    """Order search and physical fit (see ``identify_isothermal(physical=True)``)."""
-    us, ys = [p.mu for p in data], [p.y[:, None] for p in data]
-    # A and C by shift invariance: with this weighting N4SID's A, C equal PO-MOESP's to rounding
-    # (lpvjax.subspace), and the search over orders costs one small least squares per order
-    proj = subspace.projection(us, ys, block_rows=block_rows, method="moesp")
+def _identify_physical(proj, data, knots, period, *, order, max_order, block_rows, method, order_rule, max_tau_s):
+    """Order search and physical fit on the projection ``proj`` (see ``identify_isothermal(physical=True)``).
+
+    ``proj`` is the MOESP projection: A and C by shift invariance (with this weighting N4SID's
+    A, C equal PO-MOESP's to rounding, :mod:`lpvjax.subspace`), so the search over orders costs
+    one small least squares per order.
+    """
     sv = proj.singular_values
     nmax = block_rows - 1  # (block_rows - 1) * l with one output
     n0 = order if order is not None else subspace.choose_order(sv, rule=order_rule, max_order=min(max_order, nmax))
@@ -381,26 +384,39 @@ def identify_isothermal(
     period = common_period(tests, period_s)
     data = [prepare(t, ocv, knots, period) for t in tests]
     _check_knots_covered(knots, data)
-    excitation_notes: tuple[str, ...] = ()
-    if check:
-        excitation_notes = check_excitation(
+    def excitation() -> tuple[str, ...]:
+        return check_excitation(
             np.concatenate([p.mu for p in data]),
             2 * block_rows,
             knots=knots,
             current_a=np.concatenate([p.test.current_a for p in data]),
             z=np.concatenate([p.z for p in data]),
+            max_condition=EXCITATION_CONDITION,
         ).notes
+
     us, ys = [p.mu for p in data], [p.y[:, None] for p in data]
-    notes: list[str] = knee_notes + list(excitation_notes)
+    notes: list[str] = list(knee_notes)
     if physical:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
+            # the projection's Gram answers the excitation check when it is well conditioned; the
+            # full check (which names knots, directions and SoC ranges) runs only when it is not
+            try:
+                proj = subspace.projection(us, ys, block_rows=block_rows, method="moesp")
+            except subspace.SubspaceError:
+                if check:
+                    excitation()  # raises ExcitationError in battery terms when it finds the cause
+                raise
+            if check and not proj.input_condition < EXCITATION_CONDITION:
+                notes += list(excitation())
             res, sf, phys_notes = _identify_physical(
-                data, knots, period, order=order, max_order=max_order, block_rows=block_rows, method=method,
-                order_rule=order_rule, max_tau_s=max_tau_s,
+                proj, data, knots, period, order=order, max_order=max_order, block_rows=block_rows,
+                method=method, order_rule=order_rule, max_tau_s=max_tau_s,
             )
         notes += [str(w.message) for w in caught] + list(phys_notes)
     else:
+        if check:
+            notes += list(excitation())
         res, sf, raw_notes = _identify_raw(us, ys, order, max_order, block_rows, method, order_rule, stabilise, temps[0])
         notes += list(raw_notes)
     lam = np.abs(sf.eigenvalues)

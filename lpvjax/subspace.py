@@ -705,6 +705,9 @@ class Projection(eqx.Module):
     l: int = eqx.field(static=True)
     method: str = eqx.field(static=True)
     checked_order: int | None = eqx.field(static=True, default=None)
+    #: ``lambda_max / min L_kk^2`` of the channel-scaled input rows of the Gram (a lower bound of
+    #: their condition number, as in :func:`lpvjax.scheduling.check_excitation`); ``inf`` if singular.
+    input_condition: float = eqx.field(static=True, default=math.inf)
 
     def ac(self, order: int) -> tuple[np.ndarray, np.ndarray]:
         """``A`` (n, n) and ``C`` (l, n) in data units for model order ``order``."""
@@ -836,7 +839,8 @@ def _projection(inputs, outputs, block_rows, method, regularise, order) -> Proje
             "try fewer block_rows or rescale/clean the data"
         )
 
-    return Projection(us, ys, lag0s, lengths, lfac, uvec, sv, rms_np, sv_np, i, m, l, mth, order)
+    return Projection(us, ys, lag0s, lengths, lfac, uvec, sv, rms_np, sv_np, i, m, l, mth, order,
+                      float(lam_max / min_pivot) if min_pivot > 0 else math.inf)
 
 
 def _identify(inputs, outputs, order, block_rows, method, order_rule, threshold, max_order, stabilise=False,
