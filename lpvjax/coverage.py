@@ -128,8 +128,9 @@ class Coverage:
         first = min(self.knots) if self.knots else 1.0
         below = [k for k in self.dropped if k < first]
         above = [k for k in self.dropped if k >= first]
-        text = (f"{self.temperature_c:g} degC: the fit tests cover SoC only {lo:.2f}-{hi:.2f}, so knots "
-                f"{', '.join(f'{k:g}' for k in self.dropped)} are not identified there (")
+        many = len(self.dropped) > 1
+        text = (f"{self.temperature_c:g} degC: the fit tests cover SoC only {lo:.2f}-{hi:.2f}, so knot{'s' if many else ''} "
+                f"{', '.join(f'{k:g}' for k in self.dropped)} {'are' if many else 'is'} not identified there (")
         parts = []
         if above:
             parts.append("the spline extends linearly above the data")
