@@ -19,7 +19,6 @@ from .campaign import load_campaign as load_campaign
 from .campaign import save_campaign as save_campaign
 from .data import Test as Test
 from .data import make_test as make_test
-from .data import overvoltage as overvoltage
 from .data import resample as resample
 from .data import soc as soc
 from .diagnose import Diagnosis as Diagnosis
@@ -42,6 +41,7 @@ from .model import from_isothermal as from_isothermal
 from .ocv import OCVTable as OCVTable
 from .ocv import extract_ocv as extract_ocv
 from .ocv import make_ocv_table as make_ocv_table
+from .ocv import overvoltage as overvoltage
 from .pipeline import fit_campaign as fit_campaign
 from .pipeline import validate_campaign as validate_campaign
 from .pybamm_export import to_pybamm as to_pybamm

@@ -345,17 +345,10 @@ def soc(test: Test, *, check: bool = True, _csv_rows: bool = False) -> np.ndarra
     return z
 
 
-def overvoltage(test: Test, ocv, *, extrapolate: bool = False) -> np.ndarray:
-    """Over-voltage ``y = V - OCV(z, T)`` (V) at the test's soak temperature, shape (N,).
-
-    ``ocv`` is an :class:`~lpvjax.ocv.OCVTable`.  SoC comes from :func:`soc`.
-    """
-    from .ocv import check_coverage  # local: ocv imports nothing from here at module level
-
-    z = soc(test)
-    temp = np.full_like(z, test.temperature_c)
-    check_coverage(ocv, z, temp, extrapolate=extrapolate, source=test.source)
-    return test.voltage_v - np.asarray(ocv(z, temp, extrapolate=extrapolate))
+def sample_periods(time_s: np.ndarray) -> np.ndarray:
+    """Hold time of each sample (s): ``t_{k+1} - t_k``, the last repeating the one before."""
+    dt = np.diff(time_s)
+    return np.concatenate([dt, dt[-1:]])
 
 
 # --------------------------------------------------------------------------

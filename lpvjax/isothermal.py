@@ -23,9 +23,9 @@ import numpy as np
 from jaxtyping import ArrayLike
 
 from . import subspace
-from .data import Test, median_period, overvoltage, resample, soc
+from .data import Test, median_period, resample, soc
 from .errors import LpvjaxError
-from .ocv import OCVTable
+from .ocv import OCVTable, overvoltage
 from .scheduling import check_excitation, scheduling_input, spline_design, validate_knots
 from ._lti import simulate_lti
 from .physical import bound_eigenvalues, fit_standard_form

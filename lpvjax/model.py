@@ -32,6 +32,7 @@ from jaxtyping import Array, ArrayLike, Float
 from .data import first_out_of_range
 from .errors import LpvjaxError
 from .isothermal import IsothermalModel, equivalent_circuit
+from .scheduling import node_matrix as node_matrix  # re-export: it lived here
 from .scheduling import spline_design
 
 
@@ -93,12 +94,6 @@ class LPVModel(eqx.Module):
 
 
 INTERPOLATIONS = ("arrhenius", "linear")
-
-
-def node_matrix(knots: np.ndarray) -> np.ndarray:
-    """``M`` with ``values_at_nodes = M @ spline_coefficients``; nodes are the knots and SoC 1."""
-    nodes = np.concatenate([knots, [1.0]])
-    return np.concatenate([np.ones((nodes.size, 1)), np.maximum(nodes[:, None] - knots[None, :], 0.0)], axis=1)
 
 
 def coef_to_nodes(coef: Array, knots: Array) -> Array:

@@ -262,6 +262,18 @@ def check_coverage(
             )
 
 
+def overvoltage(test: Test, ocv: OCVTable, *, extrapolate: bool = False) -> np.ndarray:
+    """Over-voltage ``y = V - OCV(z, T)`` (V) of ``test`` at its soak temperature, shape (N,).
+
+    SoC ``z`` comes from :func:`~lpvjax.data.soc` (coulomb counting); SoC or
+    temperature outside the table is an error unless ``extrapolate``.
+    """
+    z = soc(test)
+    temp = np.full_like(z, test.temperature_c)
+    check_coverage(ocv, z, temp, extrapolate=extrapolate, source=test.source)
+    return test.voltage_v - np.asarray(ocv(z, temp, extrapolate=extrapolate))
+
+
 # --------------------------------------------------------------------------
 # extraction from slow-rate tests
 

@@ -19,7 +19,7 @@ diverge.  This module takes the real eigenvalues of ``A`` and
    normal equations).
 
 Both steps report what they moved, so nothing is clipped silently.  SoC
-nodes are the spline knots and SoC 1 (:func:`lpvjax.model.node_matrix`); a
+nodes are the spline knots and SoC 1 (:func:`lpvjax.scheduling.node_matrix`); a
 gain is piecewise linear between them, so positive node values make it
 positive at every SoC.
 """
@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._recurrence import linear_recurrence
+from .scheduling import node_matrix
 
 #: Node values are kept at or above this fraction of the median |value| of their gain.
 FLOOR_FRACTION = 1e-2
@@ -115,8 +116,7 @@ def nnls_gram(S: np.ndarray, r: np.ndarray, max_iter: int | None = None) -> np.n
 
 
 def _node_inverse(knots: np.ndarray) -> np.ndarray:
-    from .model import node_matrix
-
+    """``M^-1`` of :func:`~lpvjax.scheduling.node_matrix`: spline coefficients = ``M^-1 @`` node values."""
     return np.linalg.inv(node_matrix(knots))
 
 

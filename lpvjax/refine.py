@@ -42,7 +42,7 @@ from jaxtyping import Array, Float
 
 from ._lapack_threads import single_thread_lapack
 from ._sensitivity import isothermal_response, node_basis
-from .data import Test, soc
+from .data import Test, sample_periods, soc
 from .effects import Effect, ExtendedModel, Signals, response, split_model
 from .errors import LpvjaxError
 from .model import (
@@ -55,7 +55,6 @@ from .model import (
 )
 from .ocv import OCVTable, check_coverage
 from .trim import trim_knees
-from .simulate import sample_periods
 
 _X0_SCALE = 0.01  # V per unit of the x0 parameter
 _V_SCALE = 1e-3  # residuals in units of 1 mV

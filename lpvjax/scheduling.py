@@ -46,6 +46,16 @@ def spline_design(z: ArrayLike, knots: ArrayLike) -> Float[Array, "... s1"]:
     return jnp.concatenate([jnp.ones_like(z)[..., None], spline_basis(z, knots)], -1)
 
 
+def node_matrix(knots: np.ndarray) -> np.ndarray:
+    """``M`` with ``values_at_nodes = M @ spline_coefficients``; nodes are the knots and SoC 1.
+
+    A gain ``c_0 + sum_j c_j L_rho_j(z)`` (coefficients ``c``, shape (s+1,)) takes
+    the values ``M @ c`` at ``z = rho_1, ..., rho_s, 1``; ``M`` is (s+1, s+1), host-side numpy.
+    """
+    nodes = np.concatenate([knots, [1.0]])
+    return np.concatenate([np.ones((nodes.size, 1)), np.maximum(nodes[:, None] - knots[None, :], 0.0)], axis=1)
+
+
 def scheduling_input(current_a: ArrayLike, z: ArrayLike, knots: ArrayLike) -> Float[Array, "... m"]:
     """Augmented input ``mu = [u_c, p(z) u_c, u_d, p(z) u_d]`` (A and A x SoC), shape (..., 2(s+1))."""
     i = jnp.asarray(current_a, jnp.float64)

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from .data import sample_periods as sample_periods  # re-export: it lived here
 from .data import soc
 from .errors import LpvjaxError
 from .model import check_soc, check_temperatures
@@ -97,12 +98,6 @@ def _pad(a: np.ndarray, value: float) -> np.ndarray:
     n = a.shape[0]
     total = -(-n // PAD_MULTIPLE) * PAD_MULTIPLE
     return np.concatenate([a, np.full(total - n, value)])
-
-
-def sample_periods(time_s: np.ndarray) -> np.ndarray:
-    """Hold time of each sample (s): ``t_{k+1} - t_k``, the last repeating the one before."""
-    dt = np.diff(time_s)
-    return np.concatenate([dt, dt[-1:]])
 
 
 def simulate(

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .data import Test, make_test, overvoltage, soc
+from .data import Test, make_test, soc
+from .ocv import overvoltage
 
 #: Key of :attr:`Test.extra` that marks a test :func:`trim` cut (with the seconds cut).
 TRIMMED_KEY = "knee_trimmed_s"

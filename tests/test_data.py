@@ -5,9 +5,9 @@ import warnings
 import numpy as np
 import pytest
 
-from lpvjax.data import make_test, overvoltage, resample, soc
+from lpvjax.data import make_test, resample, soc
 from lpvjax.errors import DataError, DataWarning
-from lpvjax.ocv import make_ocv_table
+from lpvjax.ocv import make_ocv_table, overvoltage
 
 
 def _test(t=None, i=None, v=None, **kw):
