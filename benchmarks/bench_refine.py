@@ -124,7 +124,7 @@ def scipy_peer(args) -> None:
     from jax.flatten_util import ravel_pytree
     from scipy.optimize import least_squares
 
-    from lpvjax.refine import _problem_residuals, make_batch, make_problem, to_params
+    from lpvjax._response import make_batch, make_problem, problem_residuals, to_params
 
     campaign = make_campaign(seed=args.seed, noise_std=1e-3)
     fit = fit_campaign(campaign, order=2, block_rows=args.block_rows)
@@ -137,8 +137,8 @@ def scipy_peer(args) -> None:
     flat0, unravel = ravel_pytree(p0)
     _, prob = make_problem(p0, make_batch(tests, campaign.ocv, None, False, fit.model), campaign.ocv,
                            smooth_soc=args.smooth, smooth_temperature=args.smooth)
-    fun = jax.jit(lambda v: _problem_residuals(unravel(v), prob))
-    jac = jax.jit(jax.jacfwd(lambda v: _problem_residuals(unravel(v), prob)))
+    fun = jax.jit(lambda v: problem_residuals(unravel(v), prob))
+    jac = jax.jit(jax.jacfwd(lambda v: problem_residuals(unravel(v), prob)))
     t0 = time.perf_counter()
     sp = least_squares(lambda v: np.asarray(fun(v)), np.asarray(flat0), jac=lambda v: np.asarray(jac(v)),
                        method="trf", x_scale="jac", max_nfev=args.max_steps)

@@ -48,22 +48,22 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from ._lapack_threads import single_thread_lapack
+from ._response import (
+    RefineParams,
+    batch_response_jit,
+    make_batch,
+    make_problem,
+    problem_residuals,
+    to_model,
+    to_params,
+)
 from .data import Test
 from .effects import EFFECTS, Effect, ExtendedModel, effect_class, split_model
 from .trim import trim_knees
 from .errors import LpvjaxError
 from .model import check_temperatures
 from .ocv import OCVTable
-from .refine import (
-    RefineParams,
-    _problem_residuals,
-    batch_response_jit,
-    make_batch,
-    make_problem,
-    refine,
-    to_model,
-    to_params,
-)
+from .refine import refine
 from .simulate import PAD_MULTIPLE
 
 __all__ = [
@@ -188,8 +188,8 @@ class Candidate(eqx.Module):
 class _Linearisation:
     """What a refit of the model's own parameters could absorb, linearised, on the fit tests.
 
-    ``J`` is the Jacobian of the refinement residuals (:mod:`lpvjax.refine`) with respect
-    to the relative changes ``d`` of the model's branch and series resistances at the SoC
+    ``J`` is the Jacobian of the refinement residuals
+    (:func:`lpvjax._response.problem_residuals`) with respect to the relative changes ``d`` of the model's branch and series resistances at the SoC
     nodes (``R -> R (1 + d)``: the over-voltage is linear in the resistances for tests at
     the temperature knots, as fit tests are, so that step is exact up to the small
     smoothness penalties), ``J = U S V^T``.  A candidate effect is fitted to ``P (r - g)``:
@@ -229,7 +229,7 @@ class _Linearisation:
         fitted = eqx.combine(sol, prob.frozen)
         if not project:
             return fitted.effects[-1], jnp.zeros(self.flat.shape), cost
-        w = _problem_residuals(sol, prob)
+        w = problem_residuals(sol, prob)
         step = -(self.vt.T @ ((self.u.T @ w) / self.sv))
         return fitted.effects[-1], step, cost
 
@@ -244,7 +244,7 @@ class _Linearisation:
 @eqx.filter_jit
 def _jacobian(flat, unravel, prob):
     """Jacobian with respect to relative resistance changes (= with respect to log resistances)."""
-    return jax.jacfwd(lambda v: _problem_residuals(unravel(v), prob))(flat)
+    return jax.jacfwd(lambda v: problem_residuals(unravel(v), prob))(flat)
 
 
 def _project(w, u):
@@ -256,7 +256,7 @@ def _projected_normal(flat, unravel, prob, u):
     """``(cost, J^T J, J^T r)`` of the projected residual ``r`` at the effect parameters ``flat``."""
 
     def res(v):
-        return _project(_problem_residuals(unravel(v), prob), u)
+        return _project(problem_residuals(unravel(v), prob), u)
 
     r = res(flat)
     jac = jax.jacfwd(res)(flat)

@@ -13,8 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ._response import X0_SCALE, batch_response_jit, make_batch, to_params
 from .data import sample_periods as sample_periods  # re-export: it lived here
 from .data import soc
+from .effects import ExtendedModel
 from .errors import LpvjaxError
 from .model import check_soc, check_temperatures
 from .ocv import check_coverage
@@ -121,8 +123,6 @@ def simulate(
     range the model was identified on, and SoC outside the OCV table are
     errors unless ``extrapolate``.
     """
-    from .effects import ExtendedModel
-
     if isinstance(model, ExtendedModel):
         return _simulate_extended(model, test, ocv, x0, use_measured_temperature, extrapolate)
     z = soc(test)
@@ -172,8 +172,6 @@ def check_voltage(voltage_v, test) -> None:
 
 
 def _simulate_extended(model, test, ocv, x0, use_measured_temperature: bool, extrapolate: bool) -> Simulation:
-    from .refine import _X0_SCALE, batch_response_jit, make_batch, to_params
-
     if use_measured_temperature:
         raise LpvjaxError(
             f"{test.source}: an extended model is simulated at the soak temperature (its self-heating effect, "
@@ -182,7 +180,7 @@ def _simulate_extended(model, test, ocv, x0, use_measured_temperature: bool, ext
     check_temperatures(model.base, [float(test.temperature_c)], extrapolate=extrapolate, what=test.source)
     params = to_params(model, 1)
     if x0 is not None:
-        params = eqx.tree_at(lambda p: p.x0, params, jnp.asarray(x0, jnp.float64)[None, :] / _X0_SCALE)
+        params = eqx.tree_at(lambda p: p.x0, params, jnp.asarray(x0, jnp.float64)[None, :] / X0_SCALE)
     batch = make_batch([test], ocv, None, extrapolate, model, pad_multiple=PAD_MULTIPLE)
     y = batch_response_jit(params, batch, ocv)[0, : test.n_samples]
     z = soc(test)
