@@ -11,6 +11,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
+from ._recurrence import linear_scan
+
 
 @jax.jit
 def simulate_lti(
@@ -20,9 +22,5 @@ def simulate_lti(
     A, B, C, D, mu = (jnp.asarray(x, jnp.float64) for x in (A, B, C, D, mu))
     x0 = jnp.zeros(A.shape[0]) if x0 is None else jnp.asarray(x0, jnp.float64)
     bu = mu @ B.T  # (N, n): the input term, computed outside the loop
-
-    def step(x, b):
-        return A @ x + b, x
-
-    _, xs = jax.lax.scan(step, x0, bu)
+    xs = linear_scan(A, bu, x0, matrix=True)
     return xs @ C.T + mu @ D.T, xs

@@ -1,8 +1,47 @@
-"""A vectorised linear recurrence (no Python loop over samples, nothing to compile)."""
+"""The linear recurrence ``x[k+1] = a_k x[k] + b_k``: the one RC-branch recursion of the package.
+
+Every simulator of the package runs it: the LPV response and its
+sensitivities (:mod:`lpvjax._sensitivity`), the spline-coefficient simulator
+(:mod:`lpvjax.simulate`), the effects' extra branches and thermal state
+(:mod:`lpvjax.effects`) and the LTI simulator (:mod:`lpvjax._lti`), all
+through :func:`linear_scan` (JAX, jittable, differentiable).
+:func:`linear_recurrence` is its host-side numpy form (a vectorised prefix
+scan, for the synthetic truth and the physical fits).
+"""
 
 from __future__ import annotations
 
+import jax
 import numpy as np
+from jaxtyping import Array, ArrayLike
+
+
+def linear_scan(a: ArrayLike, b: ArrayLike, x0: ArrayLike, *, matrix: bool = False) -> Array:
+    """States ``x[0], ..., x[N-1]`` of ``x[k+1] = a_k x[k] + b_k`` from ``x[0] = x0``, shape ``b.shape``.
+
+    Row ``k`` of the result is the state sample ``k`` starts from (before its
+    input ``b_k`` acts), in the units of ``x0`` and ``b`` (volts for an RC
+    branch: ``a_k = exp(-dt_k / tau)``, ``b_k = R (1 - a_k) i_k``).  One
+    ``lax.scan`` carrying one array of ``x0``'s shape.
+
+    ``a``: per-sample factors (N, ...) applied elementwise, broadcast against the
+    state (RC branches, a diagonal model, a stacked sensitivity state); or, with
+    ``matrix=True``, one constant matrix (n, n) applied as ``a @ x`` (an LTI model).
+    """
+    if matrix:
+
+        def step(x, bk):
+            return a @ x + bk, x
+
+        _, xs = jax.lax.scan(step, x0, b)
+        return xs
+
+    def step(x, inp):
+        ak, bk = inp
+        return ak * x + bk, x
+
+    _, xs = jax.lax.scan(step, x0, (a, b))
+    return xs
 
 
 def linear_recurrence(a: np.ndarray, b: np.ndarray, x0: np.ndarray | float = 0.0) -> np.ndarray:
@@ -25,5 +64,3 @@ def linear_recurrence(a: np.ndarray, b: np.ndarray, x0: np.ndarray | float = 0.0
         d *= 2
     x0 = np.broadcast_to(np.asarray(x0, np.float64), A.shape[:-1])
     return np.concatenate([x0[..., None], A * x0[..., None] + B], axis=-1)
-
-

@@ -10,16 +10,18 @@ The parameters are ``theta = (log_tau (n,), Rn (n, 2, s+1), R0n (2, s+1), x0 (n,
 optionally with a fifth entry ``dlt (N, n)``: per-sample shifts of the log
 time constants (``tau_k[t] = exp(log_tau_k + dlt[t, k])``, e.g. SoC-dependent
 time constants, :mod:`lpvjax.effects`).
-Its Jacobian follows from the sensitivity recursions, run in the same scan:
+Its Jacobian follows from the sensitivity recursions, all driven by the voltages ``x``:
 
     dx_k/dRn_k  : Q[t+1] = lam Q[t] + (1 - lam) i_t h_t
     dx_k/dlogtau: s[t+1] = lam s[t] + lam (dt / tau) (x[t] - i_t <h_t, Rn_k>)
     dx_k/dx0_k  : p[t+1] = lam p[t],   p[0] = 1
 
 and, for a tangent ``ddlt`` of the shifts, ``u[t+1] = lam u[t] + dlam[t] (x[t] - i_t r[t]) ddlt[t]``
-(one more linear scan, run per tangent), so a forward-mode Jacobian costs one scan with a carry of n (2 (s+1) + 3)
-numbers instead of one scan per parameter.  The JVP is ``S @ dtheta`` with
-``S`` from that scan: linear in the tangent, so it linearises and transposes
+(one more linear scan, run per tangent).  Every recursion is the package's one RC recursion
+(:func:`lpvjax._recurrence.linear_scan`): a forward-mode Jacobian costs two scans, the voltages
+``x`` (n numbers carried) and then ``Q, s, p`` stacked in one array of n (2 (s+1) + 2) numbers,
+instead of one scan per parameter.  The JVP is ``S @ dtheta`` with
+``S`` from those scans: linear in the tangent, so it linearises and transposes
 like any JAX function.  (A ``custom_jvp``, not a ``custom_vjp``: forward-mode
 Jacobians keep working.)
 """
@@ -30,6 +32,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._recurrence import linear_scan
 from .scheduling import spline_design
 
 Theta = tuple[Array, Array, Array, Array]
@@ -42,44 +45,32 @@ def _scan(theta: Theta, dt: Array, current: Array, h: Array, with_sensitivity: b
     lam = jnp.exp(-dt[:, None] / tau)  # (N, n)
     r_t = jnp.einsum("tds,kds->tk", h, rn)  # branch resistance at each sample (N, n)
     drive = (1.0 - lam) * current[:, None]
+    xs = linear_scan(lam, drive * r_t, x0)  # branch voltages (N, n)
     if not with_sensitivity:
-
-        def step(x, inp):
-            lk, dk, rk = inp
-            return lk * x + dk * rk, x
-
-        _, xs = jax.lax.scan(step, x0, (lam, drive, r_t))
         return -xs.sum(1) - current * jnp.einsum("tds,ds->t", h, r0n), None, None
 
     hflat = h.reshape(h.shape[0], -1)  # (N, 2(s+1))
     m2 = hflat.shape[1]
     dlam = lam * dt[:, None] / tau  # d lam / d log tau
-
-    def step(carry, inp):
-        x, q, s, p = carry
-        lk, dk, rk, dlk, hk, ik = inp
-        out = carry
-        x_new = lk * x + dk * rk
-        q_new = lk[:, None] * q + (dk[:, None] * hk[None, :])
-        s_new = lk * s + dlk * (x - ik * rk)
-        return (x_new, q_new, s_new, lk * p), out
-
-    init = (x0, jnp.zeros((n, m2)), jnp.zeros(n), jnp.ones(n))
-    _, (xs, qs, ss, ps) = jax.lax.scan(step, init, (lam, drive, r_t, dlam, hflat, current))
+    shift_gain = dlam * (xs - current[:, None] * r_t)  # d x[t+1] / d dlt[t]  (N, n)
+    # the sensitivities, one state array (n, m2 + 2) per branch: [dx/dRn | dx/dlog_tau | dx/dx0]
+    gain = jnp.concatenate([
+        drive[:, :, None] * hflat[:, None, :],  # Q: (1 - lam) i_t h_t
+        shift_gain[:, :, None],  # s: lam (dt / tau) (x - i <h, Rn>)
+        jnp.zeros(lam.shape + (1,)),  # p: lam p
+    ], axis=2)
+    init = jnp.concatenate([jnp.zeros((n, m2 + 1)), jnp.ones((n, 1))], axis=1)
+    sv = linear_scan(lam[:, :, None], gain, init)  # (N, n, m2 + 2)
+    qs, ss, ps = sv[:, :, :m2], sv[:, :, m2], sv[:, :, m2 + 1]
     y = -xs.sum(1) - current * (hflat @ r0n.ravel())
     sens = jnp.concatenate([-ss, -qs.reshape(qs.shape[0], -1), -current[:, None] * hflat, -ps], axis=1)
-    shift_gain = dlam * (xs - current[:, None] * r_t)  # d x[t+1] / d dlt[t]  (N, n)
     return y, sens, (lam, shift_gain)
 
 
 def _shift_tangent(lam: Array, gain: Array, ddlt: Array) -> Array:
     """Output tangent of a log-tau shift tangent ``ddlt`` (N, n): ``-sum_k u_k`` (see module doc)."""
 
-    def step(u, inp):
-        lk, gk = inp
-        return lk * u + gk, u
-
-    _, us = jax.lax.scan(step, jnp.zeros(lam.shape[1]), (lam, gain * ddlt))
+    us = linear_scan(lam, gain * ddlt, jnp.zeros(lam.shape[1]))
     return -us.sum(1)
 
 

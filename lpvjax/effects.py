@@ -42,6 +42,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._constants import FARADAY, KELVIN, R_GAS
+from ._recurrence import linear_scan
 from ._sensitivity import isothermal_response
 from .errors import LpvjaxError
 from .model import LPVModel, node_matrix
@@ -111,13 +112,7 @@ def _r0_t(sig: Signals, theta) -> Array:
 def _rc_response(dt: Array, current: Array, tau: Array, r: Array) -> Array:
     """Voltage (V) of one RC branch (time constant ``tau`` s, resistance ``r`` ohm) from rest, ZOH exact."""
     lam = jnp.exp(-dt / tau)
-
-    def step(x, inp):
-        lk, gk = inp
-        return lk * x + gk, x
-
-    _, xs = jax.lax.scan(step, jnp.zeros(()), (lam, r * (1.0 - lam) * current))
-    return xs
+    return linear_scan(lam, r * (1.0 - lam) * current, jnp.zeros(()))
 
 
 class Effect(eqx.Module):

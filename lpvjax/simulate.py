@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ._recurrence import linear_scan
 from ._response import X0_SCALE, batch_response_jit, make_batch, to_params
 from .data import sample_periods as sample_periods  # re-export: it lived here
 from .data import soc
@@ -79,12 +80,7 @@ def lpv_overvoltage(
     tau = jnp.exp(log_tau)
     lam = jnp.exp(-dt_s[:, None] / tau)
     drive = r * (1.0 - lam) * current_a[:, None]
-
-    def step(x, inputs):
-        lk, gk = inputs
-        return lk * x + gk, x
-
-    _, xs = jax.lax.scan(step, x0, (lam, drive))
+    xs = linear_scan(lam, drive, x0)
     return -jnp.sum(xs, axis=1) - r0 * current_a, xs
 
 
