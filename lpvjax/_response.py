@@ -126,6 +126,8 @@ def to_model(params: RefineParams, template: LPVModel | ExtendedModel) -> LPVMod
 class Batch(eqx.Module):
     """Tests padded to one length for ``vmap``: arrays (n_tests, N_max), mask 1 on real samples.
 
+    ``dt`` hold times (s, 1 on padding), ``current`` (A, positive on discharge, 0 on
+    padding), ``y`` the measured over-voltage ``V - OCV`` (V), ``weight`` one per test;
     ``h`` is the node basis of each sample (n_tests, N_max, 2, s+1);
     ``t_index``/``t_weight`` place each test's temperature on the model's grid;
     the other per-test fields are those of :class:`~lpvjax.effects.Signals`."""
