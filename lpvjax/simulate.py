@@ -13,7 +13,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ._recurrence import linear_scan
+from ._response import X0_SCALE, batch_response_jit, make_batch, to_params
+from .data import sample_periods as sample_periods  # re-export: it lived here
 from .data import soc
+from .effects import ExtendedModel
 from .errors import LpvjaxError
 from .model import check_soc, check_temperatures
 from .ocv import check_coverage
@@ -76,12 +80,7 @@ def lpv_overvoltage(
     tau = jnp.exp(log_tau)
     lam = jnp.exp(-dt_s[:, None] / tau)
     drive = r * (1.0 - lam) * current_a[:, None]
-
-    def step(x, inputs):
-        lk, gk = inputs
-        return lk * x + gk, x
-
-    _, xs = jax.lax.scan(step, x0, (lam, drive))
+    xs = linear_scan(lam, drive, x0)
     return -jnp.sum(xs, axis=1) - r0 * current_a, xs
 
 
@@ -97,12 +96,6 @@ def _pad(a: np.ndarray, value: float) -> np.ndarray:
     n = a.shape[0]
     total = -(-n // PAD_MULTIPLE) * PAD_MULTIPLE
     return np.concatenate([a, np.full(total - n, value)])
-
-
-def sample_periods(time_s: np.ndarray) -> np.ndarray:
-    """Hold time of each sample (s): ``t_{k+1} - t_k``, the last repeating the one before."""
-    dt = np.diff(time_s)
-    return np.concatenate([dt, dt[-1:]])
 
 
 def simulate(
@@ -126,8 +119,6 @@ def simulate(
     range the model was identified on, and SoC outside the OCV table are
     errors unless ``extrapolate``.
     """
-    from .effects import ExtendedModel
-
     if isinstance(model, ExtendedModel):
         return _simulate_extended(model, test, ocv, x0, use_measured_temperature, extrapolate)
     z = soc(test)
@@ -177,8 +168,6 @@ def check_voltage(voltage_v, test) -> None:
 
 
 def _simulate_extended(model, test, ocv, x0, use_measured_temperature: bool, extrapolate: bool) -> Simulation:
-    from .refine import _X0_SCALE, batch_response_jit, make_batch, to_params
-
     if use_measured_temperature:
         raise LpvjaxError(
             f"{test.source}: an extended model is simulated at the soak temperature (its self-heating effect, "
@@ -187,7 +176,7 @@ def _simulate_extended(model, test, ocv, x0, use_measured_temperature: bool, ext
     check_temperatures(model.base, [float(test.temperature_c)], extrapolate=extrapolate, what=test.source)
     params = to_params(model, 1)
     if x0 is not None:
-        params = eqx.tree_at(lambda p: p.x0, params, jnp.asarray(x0, jnp.float64)[None, :] / _X0_SCALE)
+        params = eqx.tree_at(lambda p: p.x0, params, jnp.asarray(x0, jnp.float64)[None, :] / X0_SCALE)
     batch = make_batch([test], ocv, None, extrapolate, model, pad_multiple=PAD_MULTIPLE)
     y = batch_response_jit(params, batch, ocv)[0, : test.n_samples]
     z = soc(test)
