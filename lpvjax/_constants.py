@@ -6,3 +6,7 @@ R_GAS = 8.314462618
 FARADAY = 96485.33212
 #: 0 degC in kelvin.
 KELVIN = 273.15
+
+#: Index of the current direction in every direction-dependent array of lpvjax (models, circuits,
+#: tables): 0 charge (current < 0), 1 discharge (current > 0, positive by convention).
+CHARGE, DISCHARGE = 0, 1

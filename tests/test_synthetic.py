@@ -77,8 +77,8 @@ def test_two_branches_nonuniform():
 
 
 def test_charge_and_discharge_resistances_are_used_correctly():
-    # R0 and R1 differ by direction: [discharge, charge]
-    p = S.make_cell_params(Q, 3.3, (0.010, 0.007), ((0.004, 0.002),), (30.0,))
+    # R0 and R1 differ by direction: [charge, discharge] (lpvjax's direction order)
+    p = S.make_cell_params(Q, 3.3, (0.007, 0.010), ((0.002, 0.004),), (30.0,))
     cur, ts = 2.0, 100.0
     t = np.arange(300.0)
     i = np.where(t < ts, cur, np.where(t < 200.0, -cur, 0.0))
@@ -96,10 +96,22 @@ def test_charge_and_discharge_resistances_are_used_correctly():
     np.testing.assert_allclose(v[r], 3.3 - v_200 * np.exp(-(t[r] - 200.0) / 30.0), atol=1e-12)
 
 
+def test_direction_rows_are_charge_then_discharge(a123):
+    # one direction order in all of lpvjax: row 0 charge, row 1 discharge
+    assert (S.CHARGE, S.DISCHARGE) == (0, 1)
+    j = int(np.flatnonzero(np.isclose(a123.soc_knots, 0.5))[0])
+    assert a123.r0_ohm[1, j] == pytest.approx(0.0100, rel=1e-12)  # discharge, 25 degC, mid SoC
+    assert a123.r0_ohm[0, j] == pytest.approx(0.0095, rel=1e-12)  # charge
+    tp = S.true_parameters(a123, 25.0, [0.5])
+    model = S.true_model(a123, (25.0,))
+    r0 = np.asarray(model.resistances(0.5, 25.0, 0)[0]), np.asarray(model.resistances(0.5, 25.0, 1)[0])
+    np.testing.assert_allclose(r0, [tp.r0_charge_ohm[0], tp.r0_discharge_ohm[0]], rtol=1e-12)
+
+
 def test_soc_dependent_r0_and_arrhenius(a123):
     # R0 linear in SoC, temperature-dependent with Ea; constant-current discharge
     knots = np.array([0.0, 1.0])
-    p = S.make_cell_params(Q, 3.3, np.array([[0.02, 0.01], [0.03, 0.01]]), soc_knots=knots,
+    p = S.make_cell_params(Q, 3.3, np.array([[0.03, 0.01], [0.02, 0.01]]), soc_knots=knots,
                            r0_ea_j_per_mol=30e3)
     t = np.arange(0.0, 3000.0, 2.0)
     i = np.full_like(t, 2.3)
@@ -305,7 +317,7 @@ def _reference(params, t, i, t_amb, z0, eff, h0):
     out_v, out_t = np.zeros(t.size), np.zeros(t.size)
     for k in range(t.size):
         ik = i[k]
-        d = 1 if ik < 0 else 0
+        d = 0 if ik < 0 else 1  # direction rows as everywhere in lpvjax: 0 charge, 1 discharge
         r0 = np.interp(z, knots, params.r0_ohm[d]) * arr(params.r0_ea_j_per_mol, temp)
         r = [np.interp(z, knots, params.r_ohm[j, d]) * arr(params.r_ea_j_per_mol[j], temp) for j in range(nb)]
         f = np.interp(z, st.soc_knots, st.factor)

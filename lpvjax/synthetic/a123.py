@@ -35,15 +35,15 @@ def a123_like_ocv(z: Float[np.ndarray, ...]) -> np.ndarray:
 
 #: SoC knots of the A123-like resistance tables.
 _A123_KNOTS = np.round(np.linspace(0.0, 1.0, 11), 12)
-# SoC shape of the resistances (multiplier of the mid-SoC value): rise at low SoC,
-# and for charge also at high SoC.
+# SoC shape of the resistances (multiplier of the mid-SoC value), rows charge, discharge (as
+# everywhere in lpvjax): rise at low SoC, and for charge also at high SoC.
 _R0_SHAPE = np.array([
-    [1.60, 1.25, 1.10, 1.03, 1.00, 1.00, 1.00, 1.00, 1.00, 1.02, 1.05],  # discharge
     [1.50, 1.20, 1.08, 1.02, 1.00, 1.00, 1.00, 1.02, 1.06, 1.15, 1.35],  # charge
+    [1.60, 1.25, 1.10, 1.03, 1.00, 1.00, 1.00, 1.00, 1.00, 1.02, 1.05],  # discharge
 ])
 _R_SHAPE = np.array([
-    [2.20, 1.50, 1.20, 1.05, 1.00, 1.00, 1.00, 1.00, 1.02, 1.05, 1.10],
-    [2.00, 1.40, 1.15, 1.05, 1.00, 1.00, 1.00, 1.03, 1.10, 1.25, 1.60],
+    [2.00, 1.40, 1.15, 1.05, 1.00, 1.00, 1.00, 1.03, 1.10, 1.25, 1.60],  # charge
+    [2.20, 1.50, 1.20, 1.05, 1.00, 1.00, 1.00, 1.00, 1.02, 1.05, 1.10],  # discharge
 ])
 
 
@@ -71,8 +71,8 @@ def a123_like_params(temperatures_c: Sequence[float] = CAMPAIGN_TEMPERATURES) ->
     temps = np.array(sorted({float(t) for t in temperatures_c}))
     grid = np.round(np.linspace(0.0, 1.0, 201), 12)
     table = make_ocv_table(grid, temps, np.tile(a123_like_ocv(grid), (temps.size, 1)))
-    r0 = np.array([[0.0100], [0.0095]]) * _R0_SHAPE
-    r = np.stack([np.array([[0.0030], [0.0026]]) * _R_SHAPE, np.array([[0.0040], [0.0035]]) * _R_SHAPE])
+    r0 = np.array([[0.0095], [0.0100]]) * _R0_SHAPE  # rows: charge, discharge
+    r = np.stack([np.array([[0.0026], [0.0030]]) * _R_SHAPE, np.array([[0.0035], [0.0040]]) * _R_SHAPE])
     return make_cell_params(
         capacity_ah=2.3,
         ocv=table,

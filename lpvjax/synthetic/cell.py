@@ -14,8 +14,8 @@ import numpy as np
 from ..errors import LpvjaxError
 from ..ocv import OCVTable, make_ocv_table
 
-#: Index of the discharge / charge rows of the direction-dependent tables.
-DISCHARGE, CHARGE = 0, 1
+from .._constants import CHARGE as CHARGE
+from .._constants import DISCHARGE as DISCHARGE
 
 
 class CellParameterError(LpvjaxError):
@@ -38,7 +38,8 @@ class CellParams(eqx.Module):
             shape (n_knots,); the tables are linear in between and constant
             beyond the end knots.
         r0_ohm: series resistance R0 (ohm) at ``t_ref_c``, shape
-            (2, n_knots): row 0 discharge, row 1 charge.
+            (2, n_knots): row :data:`CHARGE` (0) charge, row :data:`DISCHARGE` (1)
+            discharge, as everywhere in lpvjax.
         r_ohm: branch resistances R_j (ohm) at ``t_ref_c``, shape
             (n_branches, 2, n_knots) (direction rows as for ``r0_ohm``).
         tau_s: branch time constants tau_j (s) at ``t_ref_c``, shape (n_branches,).
@@ -117,7 +118,7 @@ def make_cell_params(
     - ``ocv``: an :class:`~lpvjax.ocv.OCVTable`, or a number (V) for a flat
       OCV on SoC [0, 1] at every temperature.
     - ``r0_ohm`` (ohm): scalar (both directions, flat in SoC), shape (2,)
-      (``[discharge, charge]``, flat), or (2, n_knots).
+      (``[charge, discharge]``, flat), or (2, n_knots).
     - ``r_ohm`` (ohm): shape (n_branches,), (n_branches, 2) or
       (n_branches, 2, n_knots); ``tau_s`` (s): shape (n_branches,).
     - ``soc_knots``: needed only for SoC-dependent tables (default ``[0, 1]``).
