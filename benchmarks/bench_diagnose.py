@@ -30,13 +30,13 @@ from lpvjax.pipeline import rms_errors
 HIDDEN = {
     "(none)": (),
     "hysteresis": ("hysteresis",),
-    "entropic": ("entropic",),
-    "butler_volmer": ("butler_volmer",),
-    "slow_branch": ("slow_branch",),
-    "soc_time_constants": ("soc_time_constants",),
+    "ocv_temperature": ("ocv_temperature",),
+    "current_dependent_resistance": ("current_dependent_resistance",),
+    "missing_slow_branch": ("missing_slow_branch",),
+    "soc_dependent_time_constants": ("soc_dependent_time_constants",),
     "self_heating": ("self_heating",),
-    "sensor_offset": ("sensor_offset",),
-    "hysteresis + butler_volmer": ("hysteresis", "butler_volmer"),
+    "soc_drift": ("soc_drift",),
+    "hysteresis + current_dependent_resistance": ("hysteresis", "current_dependent_resistance"),
 }
 
 

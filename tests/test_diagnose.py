@@ -13,6 +13,7 @@ import warnings
 import pytest
 
 from lpvjax import synthetic as S
+from lpvjax._effect_names import EFFECT_NAMES
 from lpvjax.cli import main
 from lpvjax.diagnose import DiagnoseError, diagnose, find_effects, repair
 from lpvjax.effects import ExtendedModel
@@ -23,16 +24,9 @@ from lpvjax.serialization import load_model, save_model
 
 TEMPS = (5.0, 45.0)
 
-# synthetic effect -> the name the workflow must give it
-HIDDEN = {
-    "hysteresis": "hysteresis",
-    "entropic": "ocv_temperature",
-    "butler_volmer": "current_dependent_resistance",
-    "slow_branch": "missing_slow_branch",
-    "soc_time_constants": "soc_dependent_time_constants",
-    "self_heating": "self_heating",
-    "sensor_offset": "soc_drift",
-}
+# the hidden effects: synthetic and lpvjax.effects share one vocabulary, so the workflow must
+# name each campaign's hidden effect by the name it was hidden under
+HIDDEN = EFFECT_NAMES
 
 
 @functools.cache
@@ -52,16 +46,16 @@ def _tests(c):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("hidden", list(HIDDEN))
+@pytest.mark.parametrize("hidden", HIDDEN)
 def test_names_the_hidden_effect_and_halves_the_validation_error(hidden):
     c, model = _plain(hidden)
     wf = find_effects(model, _tests(c), c.ocv, max_rounds=1)
-    assert [e["name"] for e in wf.effects] == [HIDDEN[hidden]], wf.format()
+    assert [e["name"] for e in wf.effects] == [hidden], wf.format()
     found = wf.effects[0]
     assert found["rms_after_mv"] <= 0.5 * found["rms_before_mv"], wf.format()
-    assert isinstance(wf.model, ExtendedModel) and wf.model.effect_names == (HIDDEN[hidden],)
+    assert isinstance(wf.model, ExtendedModel) and wf.model.effect_names == (hidden,)
     d = wf.diagnoses[0]
-    assert d.best == HIDDEN[hidden] and d.candidate(HIDDEN[hidden]).significant
+    assert d.best == hidden and d.candidate(hidden).significant
 
 
 @pytest.mark.slow
@@ -77,7 +71,7 @@ def test_null_campaign_gets_none():
 
 @pytest.mark.slow
 def test_two_hidden_effects_are_found_over_two_rounds():
-    c, model = _plain("hysteresis", "butler_volmer")
+    c, model = _plain("hysteresis", "current_dependent_resistance")
     wf = find_effects(model, _tests(c), c.ocv, max_rounds=3)
     names = [e["name"] for e in wf.effects]
     assert sorted(names) == ["current_dependent_resistance", "hysteresis"], wf.format()

@@ -35,14 +35,14 @@ def _rms_mv(a, b):
     return 1e3 * float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2)))
 
 
-# (synthetic effect, its size must exceed this RMS in mV, tolerated lpvjax-vs-truth RMS in mV at 5 degC)
+# (hidden effect, its size must exceed this RMS in mV, tolerated lpvjax-vs-truth RMS in mV at 5 degC)
 CASES = {
     "hysteresis": (S.Effects.only("hysteresis"), 5.0, 1e-3),
-    "entropic": (S.Effects(entropic=ENTROPIC), 1.0, 1e-3),
-    "butler_volmer": (S.Effects.only("butler_volmer"), 1.0, 1e-3),
-    "slow_branch": (S.Effects.only("slow_branch"), 1.0, 1e-3),
-    "soc_time_constants": (S.Effects.only("soc_time_constants"), 0.3, 2e-3),
-    "sensor_offset": (S.Effects.only("sensor_offset"), 0.5, 0.05),
+    "ocv_temperature": (S.Effects(ocv_temperature=ENTROPIC), 1.0, 1e-3),
+    "current_dependent_resistance": (S.Effects.only("current_dependent_resistance"), 1.0, 1e-3),
+    "missing_slow_branch": (S.Effects.only("missing_slow_branch"), 1.0, 1e-3),
+    "soc_dependent_time_constants": (S.Effects.only("soc_dependent_time_constants"), 0.3, 2e-3),
+    "soc_drift": (S.Effects.only("soc_drift"), 0.5, 0.05),
     "self_heating": (S.Effects.only("self_heating"), 2.0, 0.4),  # quasi-static reading (documented)
 }
 
@@ -54,7 +54,7 @@ def test_extended_model_reproduces_the_truth_cell(case):
     effects, size_mv, tol_mv = CASES[case]
     ext = S.true_model(PARAMS, TEMPS, effects=effects)
     plain = S.true_model(PARAMS, TEMPS)
-    assert isinstance(ext, ExtendedModel) and len(ext.effects) == 1
+    assert isinstance(ext, ExtendedModel) and ext.effect_names == (case,)  # one vocabulary
     test = _truth_test(effects, 5.0)
     v_ext = lpvjax.simulate(ext, test, PARAMS.ocv).voltage_v
     v_plain = lpvjax.simulate(plain, test, PARAMS.ocv).voltage_v

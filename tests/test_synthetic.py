@@ -179,21 +179,42 @@ def test_effects_off_equal_plain_model(a123):
     np.testing.assert_array_equal(v0, v1)
     zero = S.Effects(
         hysteresis=S.Hysteresis(m_v=0.0, m0_v=0.0),
-        entropic=S.EntropicOCV(dudt_v_per_k=(0.0,) * 8),
-        butler_volmer=S.ButlerVolmer(fraction=0.0),
-        slow_branch=S.SlowBranch(r_ohm=0.0),
-        soc_time_constants=S.SocTimeConstants(factor=(1.0,) * 7),
-        sensor_offset=S.SensorOffset(offset_a=0.0),
+        ocv_temperature=S.EntropicOCV(dudt_v_per_k=(0.0,) * 8),
+        current_dependent_resistance=S.ButlerVolmer(fraction=0.0),
+        missing_slow_branch=S.SlowBranch(r_ohm=0.0),
+        soc_dependent_time_constants=S.SocTimeConstants(factor=(1.0,) * 7),
+        soc_drift=S.SensorOffset(offset_a=0.0),
     )
     v2, info = S.simulate_cell(a123, t, i, temperature_c=5.0, initial_soc=0.9, effects=zero)
     np.testing.assert_allclose(v2, v0, rtol=0, atol=1e-14)
     np.testing.assert_array_equal(info.measured_current_a, i)
     # and each default effect on its own does change the voltage
     for name in S.Effects.all().enabled:
-        if name == "sensor_offset":
+        if name == "soc_drift":
             continue
         v3, _ = S.simulate_cell(a123, t, i, temperature_c=5.0, initial_soc=0.9, effects=S.Effects.only(name))
         assert np.max(np.abs(v3 - v0)) > 1e-4, name
+
+
+def test_effect_names_are_those_of_lpvjax_effects():
+    from lpvjax._effect_names import EFFECT_NAMES
+    from lpvjax.effects import EFFECTS
+
+    assert tuple(f.name for f in dataclasses.fields(S.Effects)) == EFFECT_NAMES == tuple(EFFECTS)
+    assert S.Effects.all().enabled == EFFECT_NAMES
+
+
+def test_former_effect_names_still_work_with_a_warning():
+    with pytest.warns(DeprecationWarning, match="'butler_volmer' is now called 'current_dependent_resistance'"):
+        old = S.Effects.only("hysteresis", "butler_volmer")
+    assert old == S.Effects.only("hysteresis", "current_dependent_resistance")
+    with pytest.warns(DeprecationWarning, match="'sensor_offset' is now called 'soc_drift'"):
+        old = S.Effects(sensor_offset=S.SensorOffset(offset_a=0.02))
+    assert old.soc_drift == S.SensorOffset(offset_a=0.02) and old.enabled == ("soc_drift",)
+    with pytest.warns(DeprecationWarning), pytest.raises(LpvjaxError, match="give it once"):
+        S.Effects(entropic=S.EntropicOCV(), ocv_temperature=S.EntropicOCV())
+    with pytest.raises(TypeError, match="unexpected keyword argument 'entropy'"):
+        S.Effects(entropy=S.EntropicOCV())
 
 
 def test_hysteresis_gap_is_two_m(a123):
@@ -221,12 +242,12 @@ def test_entropic_term(a123):
     t, i = S.pulse_profile(Q, seed=1)
     e = S.EntropicOCV()
     for temp in (5.0, 25.0, 45.0):
-        v0, i0, v1, i1 = _plain_and(a123, t, i, S.Effects(entropic=e), temperature_c=temp, initial_soc=0.9)
+        v0, i0, v1, i1 = _plain_and(a123, t, i, S.Effects(ocv_temperature=e), temperature_c=temp, initial_soc=0.9)
         expected = np.interp(i0.soc, e.soc_knots, e.dudt_v_per_k) * (temp - 25.0)
         np.testing.assert_allclose(v1 - v0, expected, rtol=0, atol=1e-14)
         if temp != 25.0:  # 0.1-0.3 mV/K -> a few mV at 20 K from the reference
             assert 2e-3 < np.max(np.abs(v1 - v0)) < 6e-3
-    tab = S.true_ocv_table(a123, (5.0, 45.0), effects=S.Effects(entropic=e))
+    tab = S.true_ocv_table(a123, (5.0, 45.0), effects=S.Effects(ocv_temperature=e))
     assert np.asarray(tab.ocv_v)[1, 100] - np.asarray(tab.ocv_v)[0, 100] == pytest.approx(40 * 0.2e-3, rel=1e-9)
 
 
@@ -235,7 +256,7 @@ def test_butler_volmer_reduces_large_current_drop(a123):
     i = np.array([0.0, 5 * Q, 5 * Q, 0.0, -4 * Q, 0.0, 0.1 * Q, 0.0])
     t = np.arange(i.size, dtype=float)
     for temp in (25.0, -5.0):
-        v0, i0, v1, i1 = _plain_and(a123, t, i, S.Effects(butler_volmer=bv), temperature_c=temp, initial_soc=0.6)
+        v0, i0, v1, i1 = _plain_and(a123, t, i, S.Effects(current_dependent_resistance=bv), temperature_c=temp, initial_soc=0.6)
         x = bv.fraction * i0.r0_ohm * i
         b = RG * (temp + K0) / (bv.alpha * F)
         np.testing.assert_allclose(v1 - v0, x - b * np.arcsinh(x / b), rtol=1e-9, atol=1e-15)
@@ -247,19 +268,19 @@ def test_slow_branch_adds_tail_with_stated_tau(a123):
     sb = S.SlowBranch()
     i = np.concatenate([np.full(1000, Q), np.zeros(6000)])
     t = np.arange(i.size, dtype=float)
-    v0, i0, v1, i1 = _plain_and(a123, t, i, S.Effects(slow_branch=sb), initial_soc=0.9)
+    v0, i0, v1, i1 = _plain_and(a123, t, i, S.Effects(missing_slow_branch=sb), initial_soc=0.9)
     tail = -(v1 - v0)[1000:]
     assert tail[0] == pytest.approx(sb.r_ohm * Q * (1 - math.exp(-1000 / sb.tau_s)), rel=1e-9)
     tau_fit = -1.0 / np.polyfit(np.arange(tail.size), np.log(tail), 1)[0]
     assert tau_fit == pytest.approx(sb.tau_s, rel=1e-9)
     assert i1.branch_v.shape[0] == 3
-    tp = S.true_parameters(a123, 25.0, [0.5], effects=S.Effects(slow_branch=sb))
+    tp = S.true_parameters(a123, 25.0, [0.5], effects=S.Effects(missing_slow_branch=sb))
     assert tp.tau_s[:, 0] == pytest.approx([15.0, 120.0, 2000.0])
 
 
 def test_soc_dependent_time_constants(a123):
     st = S.SocTimeConstants()
-    eff = S.Effects(soc_time_constants=st)
+    eff = S.Effects(soc_dependent_time_constants=st)
     for z0 in (0.15, 0.85):
         i = np.concatenate([np.full(30, Q), np.zeros(200)])
         t = np.arange(i.size, dtype=float)
@@ -295,7 +316,7 @@ def test_sensor_offset_gives_soc_drift():
     p = S.make_cell_params(Q, 3.3, 0.01, (0.003,), (20.0,), coulombic_efficiency=1.0)
     off = S.SensorOffset()
     t, i = S.step_profile(Q, seed=0)
-    v0, i0, v1, i1 = _plain_and(p, t, i, S.Effects(sensor_offset=off), initial_soc=0.9)
+    v0, i0, v1, i1 = _plain_and(p, t, i, S.Effects(soc_drift=off), initial_soc=0.9)
     np.testing.assert_array_equal(v0, v1)  # the cell sees the same current
     np.testing.assert_allclose(i1.measured_current_a - i, off.offset_a, atol=1e-15)
     test = make_test(t, i1.measured_current_a, v1, temperature_c=25, initial_soc=0.9, capacity_ah=Q)
@@ -309,8 +330,8 @@ def _reference(params, t, i, t_amb, z0, eff, h0):
     q, eta = params.capacity_ah, params.coulombic_efficiency
     knots = params.soc_knots
     tab_z, tab_t, tab_v = (np.asarray(x) for x in (params.ocv.soc, params.ocv.temperature_c, params.ocv.ocv_v))
-    hy, en, bv, sb, st, sh = (eff.hysteresis, eff.entropic, eff.butler_volmer, eff.slow_branch,
-                              eff.soc_time_constants, eff.self_heating)
+    hy, en, bv, sb, st, sh = (eff.hysteresis, eff.ocv_temperature, eff.current_dependent_resistance, eff.missing_slow_branch,
+                              eff.soc_dependent_time_constants, eff.self_heating)
     nb = params.n_branches
     v = np.zeros(nb + 1)
     z, temp, h, s = z0, t_amb, h0, np.sign(h0)

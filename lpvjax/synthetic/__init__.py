@@ -44,7 +44,11 @@ Hidden effects (:class:`Effects`, each off unless given)
 :class:`SelfHeating` (lumped thermal model feeding the cell temperature back
 into every Arrhenius term and the entropic term) and :class:`SensorOffset`
 (the recorded current is the true current plus a bias).  Defaults are sized
-for a 2.3 Ah LFP cell; see each class.
+for a 2.3 Ah LFP cell; see each class.  Each is switched on under the name of
+the :mod:`lpvjax.effects` extension that models it (one vocabulary,
+:mod:`lpvjax._effect_names`): ``hysteresis``, ``ocv_temperature``,
+``current_dependent_resistance``, ``missing_slow_branch``,
+``soc_dependent_time_constants``, ``self_heating``, ``soc_drift``.
 
 Everything but self-heating is solved without a loop over samples (the
 linear recursions by a log-depth prefix scan); with self-heating the

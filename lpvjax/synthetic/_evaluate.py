@@ -51,7 +51,7 @@ def tau_branch_s(p: CellParams, j: int, z: np.ndarray, temp_c: np.ndarray, effec
     Includes the SoC factor of :class:`~lpvjax.synthetic.hidden_effects.SocTimeConstants` when on.
     """
     tau = p.tau_s[j] * arrhenius(p.tau_ea_j_per_mol[j], temp_c, p.t_ref_c) * np.ones_like(z)
-    st = effects.soc_time_constants
+    st = effects.soc_dependent_time_constants
     if st is not None:
         tau = tau * np.interp(z, np.asarray(st.soc_knots), np.asarray(st.factor))
     return tau
@@ -74,7 +74,7 @@ def table_ocv_v(table: OCVTable, z: np.ndarray, temp_c: np.ndarray) -> np.ndarra
 
 def entropic_term_v(effects: Effects, z: np.ndarray, temp_c: np.ndarray) -> np.ndarray:
     """Entropic OCV term ``dOCV/dT(z) (T - T_ref)`` (V); zeros when the effect is off."""
-    e = effects.entropic
+    e = effects.ocv_temperature
     if e is None:
         return np.zeros_like(z)
     return np.interp(z, np.asarray(e.soc_knots), np.asarray(e.dudt_v_per_k)) * (temp_c - e.t_ref_c)

@@ -62,15 +62,15 @@ def true_model(
         nt = temps.size
         out.append(fx.Hysteresis(jnp.full(nt, 1e3 * h.m_v), jnp.full(nt, 1e3 * h.m0_v), jnp.log(jnp.asarray(h.gamma)),
                                  jnp.arctanh(jnp.asarray(-0.999999))))
-    e = effects.entropic
+    e = effects.ocv_temperature
     if e is not None:
         dudt = np.interp(nodes, np.asarray(e.soc_knots), np.asarray(e.dudt_v_per_k))
         out.append(fx.EntropicOCV(jnp.asarray(1e3 * dudt), float(e.t_ref_c)))
-    bv = effects.butler_volmer
+    bv = effects.current_dependent_resistance
     if bv is not None:
         f = min(max(bv.fraction, 1e-9), 1 - 1e-9)
         out.append(fx.ButlerVolmer(jnp.asarray(np.log(f / (1 - f))), float(bv.alpha)))
-    sb = effects.slow_branch
+    sb = effects.missing_slow_branch
     if sb is not None:
         r_slow = sb.r_ohm * arrhenius(sb.r_ea_j_per_mol, temps, params.t_ref_c)
         tau_slow = sb.tau_s * arrhenius(sb.tau_ea_j_per_mol, temps, params.t_ref_c)
@@ -78,7 +78,7 @@ def true_model(
             raise CellParameterError("true_model: the slow branch's tau depends on temperature; lpvjax's "
                                      "missing_slow_branch effect has one tau (set tau_ea_j_per_mol = 0).")
         out.append(fx.SlowBranch(jnp.asarray(np.log(tau_slow[0])), jnp.asarray(np.log(1e3 * r_slow))))
-    st = effects.soc_time_constants
+    st = effects.soc_dependent_time_constants
     if st is not None:
         g = np.log(np.interp(nodes, np.asarray(st.soc_knots), np.asarray(st.factor)))
         eff = fx.SocTimeConstants(jnp.asarray(g), fx._hat_weights(base, 0.5))
@@ -88,7 +88,7 @@ def true_model(
     sh = effects.self_heating
     if sh is not None:
         out.append(fx.SelfHeating(jnp.log(jnp.asarray(sh.h_a_w_per_k)), jnp.log(jnp.asarray(sh.heat_capacity_j_per_k))))
-    so = effects.sensor_offset
+    so = effects.soc_drift
     if so is not None:
         out.append(fx.SocDrift(jnp.asarray(100.0 * so.offset_a), jnp.asarray(0.0)))
     return fx.ExtendedModel(base, tuple(out)) if out else base

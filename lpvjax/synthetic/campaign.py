@@ -83,7 +83,7 @@ def make_ocv_tests(
     params = a123_like_params(temperatures) if params is None else params
     effects = Effects() if effects is None else effects
     if not apply_sensor_offset:
-        effects = dataclasses.replace(effects, sensor_offset=None)
+        effects = dataclasses.replace(effects, soc_drift=None)
     q, eta = params.capacity_ah, params.coulombic_efficiency
     n_rest = int(round(rest_s / dt_s))
     n_cc = int(np.ceil(3600.0 / (c_rate * dt_s) - 1e-9))

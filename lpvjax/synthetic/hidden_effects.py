@@ -8,10 +8,20 @@ which are on.  :mod:`lpvjax.synthetic.truth` simulates them.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import equinox as eqx
 import numpy as np
 
+from .._effect_names import (
+    CURRENT_DEPENDENT_RESISTANCE,
+    HYSTERESIS,
+    MISSING_SLOW_BRANCH,
+    OCV_TEMPERATURE,
+    SELF_HEATING,
+    SOC_DEPENDENT_TIME_CONSTANTS,
+    SOC_DRIFT,
+)
 from .cell import CellParameterError
 
 
@@ -150,35 +160,99 @@ class SensorOffset(eqx.Module):
     offset_a: float = 0.015
 
 
-_EFFECT_TYPES = {
-    "hysteresis": Hysteresis,
-    "entropic": EntropicOCV,
-    "butler_volmer": ButlerVolmer,
-    "slow_branch": SlowBranch,
-    "soc_time_constants": SocTimeConstants,
-    "self_heating": SelfHeating,
-    "sensor_offset": SensorOffset,
+#: The configuration class of each hidden effect, by its name (the vocabulary of
+#: :mod:`lpvjax._effect_names`, shared with :mod:`lpvjax.effects`).
+EFFECT_TYPES: dict[str, type[eqx.Module]] = {
+    HYSTERESIS: Hysteresis,
+    OCV_TEMPERATURE: EntropicOCV,
+    CURRENT_DEPENDENT_RESISTANCE: ButlerVolmer,
+    MISSING_SLOW_BRANCH: SlowBranch,
+    SOC_DEPENDENT_TIME_CONSTANTS: SocTimeConstants,
+    SELF_HEATING: SelfHeating,
+    SOC_DRIFT: SensorOffset,
 }
+
+#: The hidden effects' former names -> their names now (deprecated: accepted with a
+#: ``DeprecationWarning`` by :class:`Effects` and :meth:`Effects.only` for one release).
+DEPRECATED_NAMES: dict[str, str] = {
+    "entropic": OCV_TEMPERATURE,
+    "butler_volmer": CURRENT_DEPENDENT_RESISTANCE,
+    "slow_branch": MISSING_SLOW_BRANCH,
+    "soc_time_constants": SOC_DEPENDENT_TIME_CONSTANTS,
+    "sensor_offset": SOC_DRIFT,
+}
+
+
+def _current_name(name: str, where: str) -> str:
+    """``name``, or the current name of a deprecated one (with a ``DeprecationWarning``)."""
+    new = DEPRECATED_NAMES.get(name)
+    if new is None:
+        return name
+    warnings.warn(
+        f"{where}: the hidden effect {name!r} is now called {new!r} (the name lpvjax.effects gives it); "
+        "the old name will be removed in the next release.",
+        DeprecationWarning,
+        stacklevel=4,
+    )
+    return new
 
 
 class Effects(eqx.Module):
     """Which hidden effects the truth cell has (``None`` = off; all off by default).
 
+    Each field is named after the :mod:`lpvjax.effects` extension that models the effect
+    (:mod:`lpvjax._effect_names`) and holds its configuration: ``hysteresis``
+    (:class:`Hysteresis`), ``ocv_temperature`` (:class:`EntropicOCV`),
+    ``current_dependent_resistance`` (:class:`ButlerVolmer`), ``missing_slow_branch``
+    (:class:`SlowBranch`), ``soc_dependent_time_constants`` (:class:`SocTimeConstants`),
+    ``self_heating`` (:class:`SelfHeating`) and ``soc_drift`` (:class:`SensorOffset`).
     Use ``Effects(hysteresis=Hysteresis(m_v=0.02))`` for a tuned one,
     ``Effects.only("hysteresis", "self_heating")`` for defaults, and
-    ``Effects.all()`` for every effect at its default magnitude.
+    ``Effects.all()`` for every effect at its default magnitude.  The former names
+    (:data:`DEPRECATED_NAMES`) are still accepted, with a ``DeprecationWarning``.
     """
 
     hysteresis: Hysteresis | None = None
-    entropic: EntropicOCV | None = None
-    butler_volmer: ButlerVolmer | None = None
-    slow_branch: SlowBranch | None = None
-    soc_time_constants: SocTimeConstants | None = None
+    ocv_temperature: EntropicOCV | None = None
+    current_dependent_resistance: ButlerVolmer | None = None
+    missing_slow_branch: SlowBranch | None = None
+    soc_dependent_time_constants: SocTimeConstants | None = None
     self_heating: SelfHeating | None = None
-    sensor_offset: SensorOffset | None = None
+    soc_drift: SensorOffset | None = None
+
+    def __init__(
+        self,
+        hysteresis: Hysteresis | None = None,
+        ocv_temperature: EntropicOCV | None = None,
+        current_dependent_resistance: ButlerVolmer | None = None,
+        missing_slow_branch: SlowBranch | None = None,
+        soc_dependent_time_constants: SocTimeConstants | None = None,
+        self_heating: SelfHeating | None = None,
+        soc_drift: SensorOffset | None = None,
+        **deprecated: eqx.Module | None,
+    ):
+        given = {
+            HYSTERESIS: hysteresis,
+            OCV_TEMPERATURE: ocv_temperature,
+            CURRENT_DEPENDENT_RESISTANCE: current_dependent_resistance,
+            MISSING_SLOW_BRANCH: missing_slow_branch,
+            SOC_DEPENDENT_TIME_CONSTANTS: soc_dependent_time_constants,
+            SELF_HEATING: self_heating,
+            SOC_DRIFT: soc_drift,
+        }
+        for old, cfg in deprecated.items():
+            if old not in DEPRECATED_NAMES:
+                raise TypeError(f"Effects() got an unexpected keyword argument {old!r}; the effects are "
+                                f"{', '.join(EFFECT_TYPES)}.")
+            new = _current_name(old, "Effects")
+            if given[new] is not None:
+                raise CellParameterError(f"Effects: {old!r} is the former name of {new!r}; give it once.")
+            given[new] = cfg
+        for name, cfg in given.items():
+            setattr(self, name, cfg)
 
     def __check_init__(self):
-        for name, cls in _EFFECT_TYPES.items():
+        for name, cls in EFFECT_TYPES.items():
             val = getattr(self, name)
             if val is not None and not isinstance(val, cls):
                 raise CellParameterError(
@@ -188,22 +262,23 @@ class Effects(eqx.Module):
     @classmethod
     def only(cls, *names: str) -> Effects:
         """The named effects at their default magnitudes, the others off."""
-        unknown = [n for n in names if n not in _EFFECT_TYPES]
+        names = tuple(_current_name(n, "Effects.only") for n in names)
+        unknown = [n for n in names if n not in EFFECT_TYPES]
         if unknown:
             raise CellParameterError(
-                f"Effects.only: unknown effect(s) {unknown}; choose from {', '.join(_EFFECT_TYPES)}."
+                f"Effects.only: unknown effect(s) {unknown}; choose from {', '.join(EFFECT_TYPES)}."
             )
-        return cls(**{n: _EFFECT_TYPES[n]() for n in names})
+        return cls(**{n: EFFECT_TYPES[n]() for n in names})
 
     @classmethod
     def all(cls) -> Effects:
         """Every hidden effect at its default magnitude."""
-        return cls.only(*_EFFECT_TYPES)
+        return cls.only(*EFFECT_TYPES)
 
     @property
     def enabled(self) -> tuple[str, ...]:
         """Names of the effects that are on."""
-        return tuple(n for n in _EFFECT_TYPES if getattr(self, n) is not None)
+        return tuple(n for n in EFFECT_TYPES if getattr(self, n) is not None)
 
     def to_dict(self) -> dict:
         """JSON-ready ``{effect: {field: value}}`` of the effects that are on."""

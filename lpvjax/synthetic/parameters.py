@@ -79,7 +79,7 @@ def true_parameters(
     rd = [r_branch_ohm(params, j, z, temp, dis) for j in range(params.n_branches)]
     rc = [r_branch_ohm(params, j, z, temp, chg) for j in range(params.n_branches)]
     tau = [tau_branch_s(params, j, z, temp, effects) for j in range(params.n_branches)]
-    sb = effects.slow_branch
+    sb = effects.missing_slow_branch
     if sb is not None:
         r_slow = sb.r_ohm * arrhenius(sb.r_ea_j_per_mol, temp, params.t_ref_c)
         rd.append(r_slow)

@@ -108,7 +108,7 @@ def _hysteresis(p: CellParams, h: Hysteresis | None, i, dt, eta_k, h0: float):
 def _electrical(p: CellParams, effects: Effects, i, z, charge, dt, temp_c):
     """Ohmic drop, branch voltages and Joule heat for a given cell-temperature trajectory."""
     r0 = r0_ohm(p, z, temp_c, charge)
-    bv = effects.butler_volmer
+    bv = effects.current_dependent_resistance
     if bv is None:
         ohmic = r0 * i
     else:
@@ -118,7 +118,7 @@ def _electrical(p: CellParams, effects: Effects, i, z, charge, dt, temp_c):
     for j in range(p.n_branches):
         rs.append(r_branch_ohm(p, j, z, temp_c, charge))
         taus.append(tau_branch_s(p, j, z, temp_c, effects))
-    sb = effects.slow_branch
+    sb = effects.missing_slow_branch
     if sb is not None:
         rs.append(sb.r_ohm * arrhenius(sb.r_ea_j_per_mol, temp_c, p.t_ref_c) * np.ones_like(z))
         taus.append(sb.tau_s * arrhenius(sb.tau_ea_j_per_mol, temp_c, p.t_ref_c) * np.ones_like(z))
@@ -210,7 +210,7 @@ def simulate_cell(
     voltage = clean.copy()
     if noise_std > 0:
         voltage += float(noise_std) * np.random.default_rng(seed).standard_normal(clean.size)
-    offset = 0.0 if effects.sensor_offset is None else float(effects.sensor_offset.offset_a)
+    offset = 0.0 if effects.soc_drift is None else float(effects.soc_drift.offset_a)
     info = SimInfo(
         soc=z,
         current_a=i,
