@@ -44,8 +44,7 @@ from jaxtyping import Array, Float
 from ._constants import FARADAY, KELVIN, R_GAS
 from ._sensitivity import isothermal_response
 from .errors import LpvjaxError
-from .model import LPVModel, node_matrix
-from .scheduling import spline_design
+from .model import LPVModel, node_weights
 
 __all__ = [
     "EFFECTS",
@@ -343,13 +342,7 @@ class SocTimeConstants(Effect):
 
     @classmethod
     def starts(cls, model):
-        return (cls(jnp.zeros(_n_nodes(model)), _hat_weights(model, 0.5)),)
-
-
-def _hat_weights(model: LPVModel, z: float) -> tuple[float, ...]:
-    knots = np.asarray(model.knots)
-    phi = np.asarray(spline_design(jnp.asarray([z]), jnp.asarray(knots)))[0] @ np.linalg.inv(node_matrix(knots))
-    return tuple(float(x) for x in phi)
+        return (cls(jnp.zeros(_n_nodes(model)), node_weights(model.knots, 0.5)),)
 
 
 class SelfHeating(Effect):

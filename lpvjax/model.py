@@ -114,6 +114,18 @@ def nodes_to_coef(values: Array, knots: Array) -> Array:
     return jnp.concatenate([values[..., :1], slopes[..., :1], jnp.diff(slopes, axis=-1)], axis=-1)
 
 
+def node_weights(knots: ArrayLike, soc: float) -> tuple[float, ...]:
+    """Weights ``w`` (s+1,) with ``f(soc) = w @ f(nodes)`` for the SoC spline on ``knots``.
+
+    The nodes are the knots and SoC 1 (fractions); ``f`` is any function of the model's
+    linear-spline class (linear between the nodes, constant below the first knot), given by
+    its values at the nodes.  Plain floats, so that a static field may hold them.
+    """
+    k = np.asarray(knots)
+    phi = np.asarray(spline_design(jnp.asarray([soc]), jnp.asarray(k)))[0] @ np.linalg.inv(node_matrix(k))
+    return tuple(float(x) for x in phi)
+
+
 def temperature_weights(grid: Array, temperature_c: Array, interpolation: str) -> tuple[Array, Array]:
     """Segment index ``k`` and weight ``w`` of each temperature between grid knots k and k+1.
 

@@ -42,7 +42,7 @@ def true_model(
     import jax.numpy as jnp
 
     from .. import effects as fx
-    from ..model import LPVModel, nodes_to_coef
+    from ..model import LPVModel, node_weights, nodes_to_coef
 
     params = a123_like_params(temperatures) if params is None else params
     effects = Effects() if effects is None else effects
@@ -81,7 +81,7 @@ def true_model(
     st = effects.soc_dependent_time_constants
     if st is not None:
         g = np.log(np.interp(nodes, np.asarray(st.soc_knots), np.asarray(st.factor)))
-        eff = fx.SocTimeConstants(jnp.asarray(g), fx._hat_weights(base, 0.5))
+        eff = fx.SocTimeConstants(jnp.asarray(g), node_weights(base.knots, 0.5))
         base = eqx.tree_at(lambda m: m.log_tau, base,
                            base.log_tau + float(np.log(np.interp(0.5, st.soc_knots, st.factor))))
         out.append(eff)
