@@ -28,11 +28,14 @@ temperature knot of the model, interpolated like the model's own.
 
 The library (:data:`EFFECTS`): ``hysteresis``, ``ocv_temperature``,
 ``current_dependent_resistance``, ``missing_slow_branch``,
-``soc_dependent_time_constants``, ``self_heating``, ``soc_drift``.
+``soc_dependent_time_constants``, ``self_heating``, ``soc_drift`` (the
+names are defined once, in :mod:`lpvjax._effect_names`, and shared with the
+hidden effects of :mod:`lpvjax.synthetic`).
 """
 
 from __future__ import annotations
 
+import abc
 from typing import ClassVar
 
 import equinox as eqx
@@ -42,6 +45,15 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._constants import FARADAY, KELVIN, R_GAS
+from ._effect_names import (
+    CURRENT_DEPENDENT_RESISTANCE,
+    HYSTERESIS,
+    MISSING_SLOW_BRANCH,
+    OCV_TEMPERATURE,
+    SELF_HEATING,
+    SOC_DEPENDENT_TIME_CONSTANTS,
+    SOC_DRIFT,
+)
 from ._sensitivity import isothermal_response
 from .errors import LpvjaxError
 from .model import LPVModel, node_weights
@@ -120,32 +132,46 @@ def _rc_response(dt: Array, current: Array, tau: Array, r: Array) -> Array:
 
 
 class Effect(eqx.Module):
-    """Base class: a model extension (see the module docstring).
+    """Abstract base of a model extension (see the module docstring).
 
-    Subclasses set ``name`` (the library name), ``stage``, ``summary`` (one line for reports)
-    and implement ``apply`` or ``log_tau_shift``, ``physical`` and ``starts``.
+    A concrete effect is an ``equinox.Module`` whose fields are its parameters (in the scaled
+    units of the module docstring).  It must set three class variables:
+
+    - ``name``: its library name, one of :data:`lpvjax._effect_names.EFFECT_NAMES`;
+    - ``stage``: when :func:`response` applies it (0: adds to the electrical response,
+      1: transforms it, 2: adds an equilibrium term);
+    - ``summary``: one line for reports;
+
+    and implement both hooks, :meth:`log_tau_shift` and :meth:`apply` (an effect that acts
+    through one of them makes the other the identity: ``None``, resp. ``y``), and
+    :meth:`physical` and :meth:`starts`.  :meth:`check_data` is optional (by default any data
+    will do).  A class that misses one of these cannot be instantiated (``TypeError``).
     """
 
-    name: ClassVar[str] = ""
-    stage: ClassVar[int] = 0
-    summary: ClassVar[str] = ""
+    name: eqx.AbstractClassVar[str]
+    stage: eqx.AbstractClassVar[int]
+    summary: eqx.AbstractClassVar[str]
 
+    @abc.abstractmethod
     def log_tau_shift(self, sig: Signals) -> Array | None:
-        """Per-sample shift of every branch's log time constant, (N,); ``None`` for no shift."""
-        return None
+        """Per-sample shift of every branch's log time constant (ln s), (N,); ``None`` for no shift."""
 
+    @abc.abstractmethod
     def apply(self, y: Array, sig: Signals, theta, ocv) -> Array:
-        """The predicted over-voltage (V) with this effect, from ``y`` without it."""
-        return y
+        """The predicted over-voltage (V), (N,), with this effect, from ``y`` (V) without it.
 
+        ``theta`` are the base parameters at the test's temperature and ``ocv`` the OCV table
+        (see the module docstring).
+        """
+
+    @abc.abstractmethod
     def physical(self) -> dict[str, float | list[float]]:
         """The parameters in SI units (V, s, ohm, W/K, J/K, A, fractions) for reports."""
-        raise NotImplementedError
 
     @classmethod
+    @abc.abstractmethod
     def starts(cls, model: LPVModel) -> tuple[Effect, ...]:
         """Starting points for fitting this effect to a ``model``'s residual (multi-start)."""
-        raise NotImplementedError
 
     def check_data(self, tests) -> str | None:
         """Why these tests cannot identify this effect (a sentence saying what to add), or ``None``."""
@@ -153,6 +179,7 @@ class Effect(eqx.Module):
 
     @property
     def n_parameters(self) -> int:
+        """Number of scalar parameters (the size of every array leaf)."""
         return int(sum(np.size(x) for x in jax.tree.leaves(self)))
 
 
@@ -188,7 +215,7 @@ class Hysteresis(Effect):
     m0_mv: Float[Array, " n_T"]
     log_gamma: Array
     h0_atanh: Array
-    name: ClassVar[str] = "hysteresis"
+    name: ClassVar[str] = HYSTERESIS
     stage: ClassVar[int] = 2
     summary: ClassVar[str] = "dynamic + instantaneous hysteresis (Plett)"
 
@@ -226,6 +253,9 @@ class Hysteresis(Effect):
             return "hysteresis needs tests that both charge and discharge; add tests with both directions."
         return None
 
+    def log_tau_shift(self, sig):
+        return None  # acts through apply only
+
 
 class EntropicOCV(Effect):
     """Temperature-dependent OCV: ``y += dOCV/dT(z) (T - reference_c)``, ``dOCV/dT`` (mV/K) on the SoC nodes.
@@ -237,7 +267,7 @@ class EntropicOCV(Effect):
 
     dudt_mv_per_k: Float[Array, " s1"]
     reference_c: float = eqx.field(static=True, default=25.0)
-    name: ClassVar[str] = "ocv_temperature"
+    name: ClassVar[str] = OCV_TEMPERATURE
     stage: ClassVar[int] = 2
     summary: ClassVar[str] = "entropic OCV term dOCV/dT(SoC) (T - T_ref)"
 
@@ -260,6 +290,9 @@ class EntropicOCV(Effect):
                     "is there; add tests at other temperatures.")
         return None
 
+    def log_tau_shift(self, sig):
+        return None  # acts through apply only
+
 
 class ButlerVolmer(Effect):
     """Current-dependent series resistance: the part ``f R0`` of R0 follows Butler-Volmer.
@@ -275,7 +308,7 @@ class ButlerVolmer(Effect):
 
     fraction_logit: Array
     alpha: float = eqx.field(static=True, default=0.5)
-    name: ClassVar[str] = "current_dependent_resistance"
+    name: ClassVar[str] = CURRENT_DEPENDENT_RESISTANCE
     stage: ClassVar[int] = 0
     summary: ClassVar[str] = "Butler-Volmer (asinh) charge-transfer resistance"
 
@@ -292,6 +325,9 @@ class ButlerVolmer(Effect):
     def starts(cls, model):
         return (cls(jnp.asarray(0.0)),)
 
+    def log_tau_shift(self, sig):
+        return None  # acts through apply only
+
 
 class SlowBranch(Effect):
     """One more RC branch (the model's order was too low): ``y -= x``, ``tau`` shared, ``R`` per temperature knot.
@@ -302,7 +338,7 @@ class SlowBranch(Effect):
 
     log_tau_s: Array
     log_r_mohm: Float[Array, " n_T"]
-    name: ClassVar[str] = "missing_slow_branch"
+    name: ClassVar[str] = MISSING_SLOW_BRANCH
     stage: ClassVar[int] = 0
     summary: ClassVar[str] = "an extra slow RC branch (order too low)"
 
@@ -318,6 +354,9 @@ class SlowBranch(Effect):
         slowest = float(np.exp(np.max(np.asarray(model.log_tau))))
         return tuple(cls(jnp.asarray(np.log(f * slowest)), _per_temperature(model, 0.0)) for f in (3.0, 30.0))
 
+    def log_tau_shift(self, sig):
+        return None  # acts through apply only
+
 
 class SocTimeConstants(Effect):
     """SoC-dependent time constants: every branch's ``tau`` times ``exp(g(z) - g(pin_soc))``.
@@ -329,7 +368,7 @@ class SocTimeConstants(Effect):
 
     log_factor: Float[Array, " s1"]
     pin: tuple[float, ...] = eqx.field(static=True)
-    name: ClassVar[str] = "soc_dependent_time_constants"
+    name: ClassVar[str] = SOC_DEPENDENT_TIME_CONSTANTS
     stage: ClassVar[int] = 0
     summary: ClassVar[str] = "time constants scheduled on SoC"
 
@@ -343,6 +382,9 @@ class SocTimeConstants(Effect):
     @classmethod
     def starts(cls, model):
         return (cls(jnp.zeros(_n_nodes(model)), node_weights(model.knots, 0.5)),)
+
+    def apply(self, y, sig, theta, ocv):
+        return y  # acts through log_tau_shift only
 
 
 class SelfHeating(Effect):
@@ -360,7 +402,7 @@ class SelfHeating(Effect):
 
     log_ha: Array
     log_cth: Array
-    name: ClassVar[str] = "self_heating"
+    name: ClassVar[str] = SELF_HEATING
     stage: ClassVar[int] = 1
     summary: ClassVar[str] = "I^2 R self-heating through a lumped thermal state"
 
@@ -383,6 +425,9 @@ class SelfHeating(Effect):
     def starts(cls, model):
         return tuple(cls(jnp.asarray(np.log(ha)), jnp.asarray(np.log(ha * 1000.0))) for ha in (0.1, 1.0))
 
+    def log_tau_shift(self, sig):
+        return None  # acts through apply only
+
 
 class SocDrift(Effect):
     """SoC drift of coulomb counting: a current-sensor offset and a capacity error.
@@ -398,7 +443,7 @@ class SocDrift(Effect):
 
     offset_10ma: Array
     capacity_error_pct: Array
-    name: ClassVar[str] = "soc_drift"
+    name: ClassVar[str] = SOC_DRIFT
     stage: ClassVar[int] = 2
     summary: ClassVar[str] = "coulomb-counting drift (current offset, capacity error)"
 
@@ -422,6 +467,9 @@ class SocDrift(Effect):
     @classmethod
     def starts(cls, model):
         return (cls(jnp.asarray(0.0), jnp.asarray(0.0)),)
+
+    def log_tau_shift(self, sig):
+        return None  # acts through apply only
 
 
 #: The library of candidate effects, by name.
@@ -450,8 +498,9 @@ def effect_class(name: str) -> type[Effect]:
 class ExtendedModel(eqx.Module):
     """An :class:`~lpvjax.model.LPVModel` with extensions (:class:`Effect`), simulated and refined as one.
 
-    The attributes of the base model (``order``, ``knots``,
-    ``temperatures_c``, ``soc_range`` ...) read through.
+    The base model's grid reads through as properties (``temperatures_c``, ``knots``,
+    ``soc_range``, ``temperature_range``, ``interpolation``, ``order``); its parameters and
+    methods, which leave the effects out, are those of ``base``.
     """
 
     base: LPVModel
@@ -462,13 +511,39 @@ class ExtendedModel(eqx.Module):
         if len(set(names)) != len(names):
             raise LpvjaxError(f"ExtendedModel: effects {names} repeat one; each effect may appear once.")
 
-    def __getattr__(self, item):  # read-through to the base model
-        if item in ("base", "effects") or item.startswith("__"):
-            raise AttributeError(item)
-        return getattr(self.base, item)
+    @property
+    def temperatures_c(self) -> Float[Array, " n_T"]:
+        """The base model's temperature knots (degC)."""
+        return self.base.temperatures_c
+
+    @property
+    def knots(self) -> Float[Array, " s"]:
+        """The base model's SoC spline knots (fractions)."""
+        return self.base.knots
+
+    @property
+    def soc_range(self) -> tuple[float, float]:
+        """SoC range (fractions) the base model was identified on."""
+        return self.base.soc_range
+
+    @property
+    def temperature_range(self) -> tuple[float, float]:
+        """Temperature range (degC) of the base model's knots."""
+        return self.base.temperature_range
+
+    @property
+    def interpolation(self) -> str:
+        """How the base model interpolates over temperature (``"arrhenius"`` or ``"linear"``)."""
+        return self.base.interpolation
+
+    @property
+    def order(self) -> int:
+        """Number of RC branches of the base model (the effects' own states not counted)."""
+        return self.base.order
 
     @property
     def effect_names(self) -> tuple[str, ...]:
+        """Library names of the effects, in order."""
         return tuple(e.name for e in self.effects)
 
     def with_effect(self, effect: Effect) -> ExtendedModel:

@@ -68,7 +68,7 @@ def _rms(err: np.ndarray) -> float:
 
 def _score(model, test: Test, ocv, start_s: float, fit_rms: float) -> HoldoutRow:
     scored = trim(test, knee(test, ocv))
-    lo, hi = model.base.soc_range if hasattr(model, "base") else model.soc_range
+    lo, hi = model.soc_range  # an ExtendedModel reads its base model's range through
     sim = simulate(model, scored, ocv, extrapolate=True)
     err = np.asarray(sim.voltage_v) - scored.voltage_v
     tail = scored.time_s >= start_s

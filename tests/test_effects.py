@@ -129,3 +129,35 @@ def test_unknown_effect_name_lists_the_library():
         effect_class("hysterisis")
     with pytest.raises(LpvjaxError, match="repeat"):
         ExtendedModel(S.true_model(PARAMS, TEMPS), (Hysteresis.starts(S.true_model(PARAMS, TEMPS))[0],) * 2)
+
+
+def test_effect_is_an_abstract_base_that_every_library_effect_implements():
+    from lpvjax.effects import Effect
+
+    with pytest.raises(TypeError, match="abstract"):
+        Effect()
+
+    class Incomplete(Effect):  # no stage / summary, no log_tau_shift / physical / starts
+        name = "incomplete"
+
+        def apply(self, y, sig, theta, ocv):
+            return y
+
+    with pytest.raises(TypeError, match="abstract"):
+        Incomplete()
+    base = S.true_model(PARAMS, TEMPS)
+    for name, cls in EFFECTS.items():
+        start = cls.starts(base)[0]  # instantiable: every abstract method and class variable is set
+        assert isinstance(start, Effect) and start.name == name and start.stage in (0, 1, 2) and start.summary
+        assert isinstance(start.physical(), dict)
+
+
+def test_extended_model_forwards_only_the_base_models_grid():
+    base = S.true_model(PARAMS, TEMPS)
+    ext = ExtendedModel(base, (Hysteresis.starts(base)[0],))
+    for attr in ("order", "soc_range", "temperature_range", "interpolation"):
+        assert getattr(ext, attr) == getattr(base, attr)
+    for attr in ("temperatures_c", "knots"):
+        np.testing.assert_array_equal(getattr(ext, attr), getattr(base, attr))
+    with pytest.raises(AttributeError):
+        ext.log_tau  # the base model's parameters leave the effects out: use ext.base  # noqa: B018
