@@ -25,6 +25,7 @@ import numpy as np
 from .data import Test, soc
 from .errors import LpvjaxError
 from .isothermal import DIRECTIONS, IsothermalModel
+from .scheduling import node_matrix
 
 #: Currents below this C-rate are rest (sensor noise), not excitation of a direction.
 REST_C_RATE = 0.01
@@ -145,8 +146,6 @@ class Coverage:
 
 def _node_values(model: IsothermalModel) -> tuple[np.ndarray, np.ndarray]:
     """Resistances at the nodes (knots and SoC 1): R0 (2, s+1) and R_k (n, 2, s+1), ohm."""
-    from .model import node_matrix
-
     knots = np.asarray(model.knots, np.float64)
     s1 = knots.size + 1
     M = node_matrix(knots)
@@ -158,8 +157,6 @@ def _node_values(model: IsothermalModel) -> tuple[np.ndarray, np.ndarray]:
 
 def _with_node_values(model: IsothermalModel, r0: np.ndarray, rk: np.ndarray) -> IsothermalModel:
     """``model`` with its B, D set from node resistances (inverse of :func:`_node_values`)."""
-    from .model import node_matrix
-
     knots = np.asarray(model.knots, np.float64)
     s1 = knots.size + 1
     Minv = np.linalg.inv(node_matrix(knots))

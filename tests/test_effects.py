@@ -35,14 +35,14 @@ def _rms_mv(a, b):
     return 1e3 * float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2)))
 
 
-# (synthetic effect, its size must exceed this RMS in mV, tolerated lpvjax-vs-truth RMS in mV at 5 degC)
+# (hidden effect, its size must exceed this RMS in mV, tolerated lpvjax-vs-truth RMS in mV at 5 degC)
 CASES = {
     "hysteresis": (S.Effects.only("hysteresis"), 5.0, 1e-3),
-    "entropic": (S.Effects(entropic=ENTROPIC), 1.0, 1e-3),
-    "butler_volmer": (S.Effects.only("butler_volmer"), 1.0, 1e-3),
-    "slow_branch": (S.Effects.only("slow_branch"), 1.0, 1e-3),
-    "soc_time_constants": (S.Effects.only("soc_time_constants"), 0.3, 2e-3),
-    "sensor_offset": (S.Effects.only("sensor_offset"), 0.5, 0.05),
+    "ocv_temperature": (S.Effects(ocv_temperature=ENTROPIC), 1.0, 1e-3),
+    "current_dependent_resistance": (S.Effects.only("current_dependent_resistance"), 1.0, 1e-3),
+    "missing_slow_branch": (S.Effects.only("missing_slow_branch"), 1.0, 1e-3),
+    "soc_dependent_time_constants": (S.Effects.only("soc_dependent_time_constants"), 0.3, 2e-3),
+    "soc_drift": (S.Effects.only("soc_drift"), 0.5, 0.05),
     "self_heating": (S.Effects.only("self_heating"), 2.0, 0.4),  # quasi-static reading (documented)
 }
 
@@ -54,7 +54,7 @@ def test_extended_model_reproduces_the_truth_cell(case):
     effects, size_mv, tol_mv = CASES[case]
     ext = S.true_model(PARAMS, TEMPS, effects=effects)
     plain = S.true_model(PARAMS, TEMPS)
-    assert isinstance(ext, ExtendedModel) and len(ext.effects) == 1
+    assert isinstance(ext, ExtendedModel) and ext.effect_names == (case,)  # one vocabulary
     test = _truth_test(effects, 5.0)
     v_ext = lpvjax.simulate(ext, test, PARAMS.ocv).voltage_v
     v_plain = lpvjax.simulate(plain, test, PARAMS.ocv).voltage_v
@@ -129,3 +129,35 @@ def test_unknown_effect_name_lists_the_library():
         effect_class("hysterisis")
     with pytest.raises(LpvjaxError, match="repeat"):
         ExtendedModel(S.true_model(PARAMS, TEMPS), (Hysteresis.starts(S.true_model(PARAMS, TEMPS))[0],) * 2)
+
+
+def test_effect_is_an_abstract_base_that_every_library_effect_implements():
+    from lpvjax.effects import Effect
+
+    with pytest.raises(TypeError, match="abstract"):
+        Effect()
+
+    class Incomplete(Effect):  # no stage / summary, no log_tau_shift / physical / starts
+        name = "incomplete"
+
+        def apply(self, y, sig, theta, ocv):
+            return y
+
+    with pytest.raises(TypeError, match="abstract"):
+        Incomplete()
+    base = S.true_model(PARAMS, TEMPS)
+    for name, cls in EFFECTS.items():
+        start = cls.starts(base)[0]  # instantiable: every abstract method and class variable is set
+        assert isinstance(start, Effect) and start.name == name and start.stage in (0, 1, 2) and start.summary
+        assert isinstance(start.physical(), dict)
+
+
+def test_extended_model_forwards_only_the_base_models_grid():
+    base = S.true_model(PARAMS, TEMPS)
+    ext = ExtendedModel(base, (Hysteresis.starts(base)[0],))
+    for attr in ("order", "soc_range", "temperature_range", "interpolation"):
+        assert getattr(ext, attr) == getattr(base, attr)
+    for attr in ("temperatures_c", "knots"):
+        np.testing.assert_array_equal(getattr(ext, attr), getattr(base, attr))
+    with pytest.raises(AttributeError):
+        ext.log_tau  # the base model's parameters leave the effects out: use ext.base  # noqa: B018
