@@ -29,19 +29,19 @@ os.environ.setdefault("LPVJAX_CACHE_DIR", "off")
 import jax  # noqa: E402
 
 import lpvjax  # noqa: E402
-from lpvjax import campaign, data, isothermal, physical, pipeline, scheduling, subspace  # noqa: E402
+from lpvjax import campaign, data, isothermal, ocv, physical, pipeline, scheduling, subspace, trim  # noqa: E402
 
 #: (label, module, function name): the stages, in pipeline order.
 STAGES = [
     ("loading", campaign, "load_campaign"),
     ("resampling", data, "resample"),
-    ("OCV evaluation (over-voltage)", data, "overvoltage"),
+    ("OCV evaluation (over-voltage)", ocv, "overvoltage"),
     ("excitation check", scheduling, "check_excitation"),
     ("Gram accumulation", subspace, "_experiment_gram_host"),
     ("factorisation and SVD (projection)", subspace, "_projection"),
     ("A, C for one order", subspace.Projection, "ac"),
     ("B/D/x0 fit (physical, NNLS)", physical, "fit_standard_form"),
-    ("RMS simulations (isothermal)", isothermal, "simulate_prepared"),
+    ("RMS simulations (isothermal, batched)", isothermal, "lti_outputs"),
     ("order search (per temperature)", isothermal, "_identify_physical"),
     ("identify one temperature", isothermal, "identify_isothermal"),
     ("fit_campaign", pipeline, "fit_campaign"),
@@ -77,7 +77,7 @@ def _wrap(label, owner, name):
 
     setattr(owner, name, timed)
     # modules that imported the function by name get the wrapper too
-    for mod in (pipeline, isothermal, campaign, data, subspace):
+    for mod in (pipeline, isothermal, campaign, data, ocv, subspace, trim):
         if getattr(mod, name, None) is fn:
             setattr(mod, name, timed)
 
