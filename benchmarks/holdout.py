@@ -18,6 +18,8 @@ import time
 import warnings
 from pathlib import Path
 
+from _table import print_table
+
 from lpvjax.campaign import load_campaign
 from lpvjax.holdout import leave_one_temperature_out, time_split
 
@@ -57,16 +59,7 @@ def main(argv=None) -> int:
         if esc:
             cells.append(f"{ESC_AS_FITTED.get(int(round(r.temperature_c)), float('nan')):.1f}")
         lines.append(cells)
-    if args.markdown:
-        print("| " + " | ".join(head) + " |")
-        print("|" + "---|" * len(head))
-        for cells in lines:
-            print("| " + " | ".join(cells) + " |")
-    else:
-        w = [max(len(h), *(len(x[k]) for x in lines)) for k, h in enumerate(head)]
-        print("  ".join(h.rjust(w[k]) for k, h in enumerate(head)))
-        for cells in lines:
-            print("  ".join(x.rjust(w[k]) for k, x in enumerate(cells)))
+    print_table(head, lines, markdown=args.markdown)
     return 0
 
 

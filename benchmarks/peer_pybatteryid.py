@@ -58,6 +58,8 @@ import time
 import warnings
 from pathlib import Path
 
+from _table import print_table
+
 import numpy as np
 
 ESC_AS_FITTED = {-25: 88.4, -15: 27.1, -5: 23.0, 5: 15.5, 15: 18.3, 25: 22.1, 35: 18.2, 45: 9.2}
@@ -397,16 +399,7 @@ def main(argv=None) -> int:
         lines.append(cells)
     print(f"RMS (mV) over SoC 5-95 %; held-out = last {1 - args.fraction:.0%} of each test after fitting on the "
           f"first {args.fraction:.0%}; diverged = not finite or > {DIVERGED_MV:g} mV")
-    if args.markdown:
-        print("| " + " | ".join(head) + " |")
-        print("|" + "---:|" * len(head))
-        for cells in lines:
-            print("| " + " | ".join(cells) + " |")
-    else:
-        w = [max(len(h), *(len(x[k]) for x in lines)) for k, h in enumerate(head)]
-        print("  ".join(h.rjust(w[k]) for k, h in enumerate(head)))
-        for cells in lines:
-            print("  ".join(x.rjust(w[k]) for k, x in enumerate(cells)))
+    print_table(head, lines, markdown=args.markdown)
     n_div = sum(bool(r.get("heldout_diverged")) for r in peer.values())
     print(f"PyBatteryID held-out diverged at {n_div} of {len(peer)} temperatures; "
           f"wall time lpvjax {t_in:.0f} s (fit+validate) + {t_split:.0f} s (time split), PyBatteryID {t_peer:.0f} s")
