@@ -29,6 +29,7 @@ from .effects import ExtendedModel as ExtendedModel
 from .errors import DataError as DataError
 from .errors import DataWarning as DataWarning
 from .errors import ExcitationError as ExcitationError
+from .errors import FitError as FitError
 from .errors import LpvjaxError as LpvjaxError
 from .isothermal import EquivalentCircuit as EquivalentCircuit
 from .isothermal import IsothermalModel as IsothermalModel

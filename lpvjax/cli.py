@@ -24,8 +24,11 @@ from pathlib import Path
 import numpy as np
 
 from ._io import atomic_write_text
-
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+from .errors import EXIT_BAD_INPUT as EXIT_BAD_INPUT
+from .errors import EXIT_FAILED as EXIT_FAILED
+from .errors import EXIT_INTERRUPTED as EXIT_INTERRUPTED
+from .errors import EXIT_OK as EXIT_OK
+from .errors import DataError, FitError, LpvjaxError, exit_code
 
 
 def _say(msg: str) -> None:
@@ -86,10 +89,8 @@ def _writable_folder(folder: Path, option: str, what: str) -> None:
         raise _bad_input(f"{option} {what}: folder {folder} is not writable; choose another place.")
 
 
-def _bad_input(msg: str):
-    from .errors import LpvjaxError
-
-    return LpvjaxError(msg)
+def _bad_input(msg: str) -> DataError:
+    return DataError(msg)
 
 
 def check_output_file(path: str | os.PathLike, option: str = "-o") -> Path:
@@ -174,7 +175,6 @@ def _fit_context(campaign, temperature: float | None, e: Exception) -> str:
 
 def cmd_fit(args) -> int:
     from .campaign import load_campaign
-    from .errors import LpvjaxError
     from .pipeline import fit_campaign
     from .serialization import save_model
 
@@ -209,8 +209,8 @@ def cmd_fit(args) -> int:
         msg = _fit_context(campaign, current[0], e)
         try:
             err = type(e)(msg)
-        except Exception:  # noqa: BLE001 - a subclass with another signature: keep the base type
-            err = LpvjaxError(msg)
+        except Exception:  # noqa: BLE001 - a subclass with another signature: keep its kind (exit code)
+            err = FitError(msg) if isinstance(e, FitError) else DataError(msg)
         raise err from e
     _print_fit(fit)
 
@@ -314,17 +314,16 @@ def _fraction(text: str) -> float:
 def _cmd_holdout(args) -> int:
     """``validate --time-split F`` / ``--leave-one-temperature-out``: fit here, score held-out data."""
     from .campaign import load_campaign
-    from .errors import LpvjaxError
     from .holdout import leave_one_temperature_out, time_split
     from .serialization import json_safe
 
     if args.campaign is not None:
-        raise LpvjaxError(
+        raise DataError(
             f"lpvjax validate: with --time-split or --leave-one-temperature-out give only the campaign folder (the "
             f"model is fitted on the kept data here), not {args.model!r} and {args.campaign!r}."
         )
     if args.extrapolate:
-        raise LpvjaxError("lpvjax validate: held-out scoring always simulates the held-out data as they come "
+        raise DataError("lpvjax validate: held-out scoring always simulates the held-out data as they come "
                           "(extrapolation is flagged per test); drop --extrapolate.")
     campaign = load_campaign(args.model, allow_outside=args.allow_outside, progress=_say)
     if args.leave_one_temperature_out:
@@ -371,9 +370,7 @@ def cmd_validate(args) -> int:
     if args.time_split is not None or args.leave_one_temperature_out:
         return _cmd_holdout(args)
     if args.campaign is None:
-        from .errors import LpvjaxError
-
-        raise LpvjaxError("lpvjax validate: give a model file and a campaign folder (or only a campaign folder "
+        raise DataError("lpvjax validate: give a model file and a campaign folder (or only a campaign folder "
                           "with --time-split F or --leave-one-temperature-out).")
     model, meta = load_model(args.model)
     campaign = load_campaign(args.campaign, allow_outside=args.allow_outside, progress=_say)
@@ -438,17 +435,15 @@ def _test_name(test) -> str:
 
 def _pick_tests(campaign, name: str | None):
     """The campaign tests to simulate: the one named ``name`` (file or stem), or every fit/validate test."""
-    from .errors import LpvjaxError
-
     if name is None:
         tests = [t for t in campaign.tests if t.role in ("fit", "validate")]
         if not tests:
-            raise LpvjaxError(f"{campaign.path}: has no test with role 'fit' or 'validate'; name one with --test.")
+            raise DataError(f"{campaign.path}: has no test with role 'fit' or 'validate'; name one with --test.")
         return tests
     hits = [t for t in campaign.tests if name in (_test_name(t), Path(_test_name(t)).stem)]
     if not hits:
         names = ", ".join(_test_name(t) for t in campaign.tests)
-        raise LpvjaxError(f"{campaign.path}: no test named {name!r}; the campaign has: {names}.")
+        raise DataError(f"{campaign.path}: no test named {name!r}; the campaign has: {names}.")
     return hits[:1]
 
 
@@ -456,17 +451,15 @@ def _read_profile(args):
     """A current-profile CSV as a :class:`~lpvjax.data.Test`, the OCV table, and whether it has measured voltage."""
     from .campaign import load_campaign, read_csv_columns, read_ocv_csv
     from .data import make_test
-    from .errors import LpvjaxError
-
     path = Path(args.source)
     if args.ocv is None:
-        raise LpvjaxError(f"{path}: a profile CSV needs an OCV table: give --ocv ocv.csv (or a campaign folder).")
+        raise DataError(f"{path}: a profile CSV needs an OCV table: give --ocv ocv.csv (or a campaign folder).")
     ocv_path = Path(args.ocv)
     capacity, eta = args.capacity, args.coulombic_efficiency
     if ocv_path.is_dir() or ocv_path.suffix == ".json":  # a campaign: its OCV table, capacity and efficiency
         camp = load_campaign(ocv_path, allow_outside=args.allow_outside, progress=_say)
         if camp.ocv is None:
-            raise LpvjaxError(f"{ocv_path}: campaign has no OCV table ('ocv' in campaign.json); give --ocv ocv.csv.")
+            raise DataError(f"{ocv_path}: campaign has no OCV table ('ocv' in campaign.json); give --ocv ocv.csv.")
         ocv = camp.ocv
         capacity = camp.capacity_ah if capacity is None else capacity
         eta = camp.coulombic_efficiency if eta is None else eta
@@ -476,13 +469,13 @@ def _read_profile(args):
         ("--initial-soc (the SoC at its first sample, 0..1)", args.initial_soc),
         ("--capacity (Ah; or --ocv CAMPAIGN to take the campaign's)", capacity)) if val is None]
     if missing:
-        raise LpvjaxError(f"{path}: a profile CSV needs {' and '.join(missing)}.")
+        raise DataError(f"{path}: a profile CSV needs {' and '.join(missing)}.")
     cols = read_csv_columns(path, PROFILE_COLUMNS, optional=("voltage_v", "temperature_c"))
     measured_t = cols.get("temperature_c")
     temperature = args.temperature
     if temperature is None:
         if not (args.use_measured_temperature and measured_t is not None):
-            raise LpvjaxError(f"{path}: give --temperature (degC) for the profile, or --use-measured-temperature "
+            raise DataError(f"{path}: give --temperature (degC) for the profile, or --use-measured-temperature "
                               "with a 'temperature_c' column in the CSV.")
         temperature = float(np.median(measured_t))
     has_v = "voltage_v" in cols
@@ -510,7 +503,6 @@ def _write_simulation(path: Path, test, sim, measured: bool, measured_temperatur
 
 def cmd_simulate(args) -> int:
     from .campaign import load_campaign
-    from .errors import LpvjaxError
     from .pipeline import campaign_ocv
     from .serialization import load_model
     from .simulate import simulate
@@ -520,13 +512,13 @@ def cmd_simulate(args) -> int:
     src = Path(args.source)
     is_campaign = src.is_dir() or src.suffix == ".json"
     if not is_campaign and not src.is_file():
-        raise LpvjaxError(f"{src}: not found; give a campaign folder (with campaign.json) or a profile CSV.")
+        raise DataError(f"{src}: not found; give a campaign folder (with campaign.json) or a profile CSV.")
     if is_campaign:
         given = [o for o, v in (("--temperature", args.temperature), ("--initial-soc", args.initial_soc),
                                 ("--capacity", args.capacity), ("--ocv", args.ocv),
                                 ("--coulombic-efficiency", args.coulombic_efficiency)) if v is not None]
         if given:
-            raise LpvjaxError(f"{', '.join(given)}: only for a profile CSV; a campaign's tests carry their own.")
+            raise DataError(f"{', '.join(given)}: only for a profile CSV; a campaign's tests carry their own.")
         campaign = load_campaign(src, allow_outside=args.allow_outside, progress=_say)
         _warn_capacity(meta, campaign, args.model)
         ocv = campaign_ocv(campaign)
@@ -538,21 +530,21 @@ def cmd_simulate(args) -> int:
             runs.append((trim(t, at), True))
     else:
         if args.test is not None:
-            raise LpvjaxError(f"--test: only for a campaign folder; {src} is a single profile.")
+            raise DataError(f"--test: only for a campaign folder; {src} is a single profile.")
         test, ocv, has_v = _read_profile(args)
         runs = [(test, has_v)]
     out = Path(args.output) if args.output else None
     if out is None and not any(m for _, m in runs):
-        raise LpvjaxError(f"{src}: has no measured voltage_v to compare with, so give -o out.csv for the simulation.")
+        raise DataError(f"{src}: has no measured voltage_v to compare with, so give -o out.csv for the simulation.")
     if out is not None and len(runs) > 1 and out.suffix == ".csv":
-        raise LpvjaxError(f"-o {out}: {len(runs)} tests give one CSV each; name a folder, or pick one with --test.")
+        raise DataError(f"-o {out}: {len(runs)} tests give one CSV each; name a folder, or pick one with --test.")
     if out is not None:
         (check_output_folder if len(runs) > 1 or out.is_dir() else check_output_file)(out)
     targets = [None] * len(runs) if out is None else [
         out / _test_name(t) if len(runs) > 1 or out.is_dir() else out for t, _ in runs]
     for (test, _), path in zip(runs, targets):
         if path is not None and path.resolve() == Path(test.source).resolve():
-            raise LpvjaxError(f"-o {out}: would overwrite the input {test.source}; write elsewhere.")
+            raise DataError(f"-o {out}: would overwrite the input {test.source}; write elsewhere.")
     rows = []
     for (test, measured), path in zip(runs, targets):
         _say(f"simulating {_test_name(test)} ({test.n_samples} samples, {test.temperature_c:g} degC) ...")
@@ -583,17 +575,15 @@ def cmd_simulate(args) -> int:
 
 def _check_model_matches(meta: dict, campaign, model_path) -> None:
     """The model file's cell and capacity (written by lpvjax fit) against the campaign's."""
-    from .errors import LpvjaxError
-
     cell = meta.get("cell")
     if cell is not None and campaign.cell is not None and str(cell) != str(campaign.cell):
-        raise LpvjaxError(
+        raise DataError(
             f"{model_path} was fitted to cell {cell!r}, but {campaign.path} is cell {campaign.cell!r}; diagnose a "
             "model with the campaign of its own cell (or fit one to this campaign with lpvjax fit)."
         )
     cap = meta.get("capacity_ah")
     if cap is not None and abs(float(cap) - campaign.capacity_ah) > 0.05 * campaign.capacity_ah:
-        raise LpvjaxError(
+        raise DataError(
             f"{model_path} was fitted with capacity {float(cap):g} Ah, but {campaign.path} says "
             f"{campaign.capacity_ah:g} Ah; these are different cells or the capacity changed (refit the model)."
         )
@@ -602,12 +592,11 @@ def _check_model_matches(meta: dict, campaign, model_path) -> None:
 def cmd_diagnose(args) -> int:
     from .campaign import load_campaign
     from .diagnose import diagnose, find_effects
-    from .errors import LpvjaxError
     from .pipeline import campaign_ocv
     from .serialization import json_safe, load_model, save_model
 
     if args.output and not args.repair:
-        raise LpvjaxError("-o/--output writes the repaired model; add --repair (or drop -o).")
+        raise DataError("-o/--output writes the repaired model; add --repair (or drop -o).")
     if args.output:
         check_output_file(args.output)
     if args.figures:
@@ -1024,29 +1013,29 @@ def _attach_negative_values(argv: list[str]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(_attach_negative_values(list(sys.argv[1:] if argv is None else argv)))
-    from .errors import LpvjaxError
-
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("default")
             if not args.debug:  # one line per warning, without the source line
                 warnings.showwarning = lambda msg, cat, *a, **k: _say(f"lpvjax: warning: {msg}")
             return int(args.func(args))
-    except KeyboardInterrupt as e:
-        if args.debug:
-            traceback.print_exc()
+    except (Exception, KeyboardInterrupt) as e:  # noqa: BLE001 - one line and an exit code (errors.EXIT_BY_CLASS)
+        return _report(args, e)
+
+
+def _report(args, e: BaseException) -> int:
+    """One line on stderr for the exception that ended a command (the traceback with ``--debug``); its
+    exit code comes from :func:`lpvjax.errors.exit_code`, by class: the one place that maps them."""
+    if args.debug:
+        traceback.print_exc()
+    code = exit_code(e)
+    if code == EXIT_INTERRUPTED:
         _say(f"lpvjax {args.command}: {e if isinstance(e, Interrupted) else 'interrupted'} (Ctrl-C)")
-        return EXIT_INTERRUPTED
-    except (LpvjaxError, FileNotFoundError) as e:
-        if args.debug:
-            traceback.print_exc()
+    elif isinstance(e, (LpvjaxError, FileNotFoundError)):
         _say(f"lpvjax {args.command}: error: {e}")
-        return EXIT_BAD_INPUT
-    except Exception as e:  # noqa: BLE001 - report, exit 1; --debug shows the traceback
-        if args.debug:
-            traceback.print_exc()
+    else:
         _say(f"lpvjax {args.command}: failed: {type(e).__name__}: {e} (rerun with --debug for the traceback)")
-        return EXIT_FAILED
+    return code
 
 
 if __name__ == "__main__":

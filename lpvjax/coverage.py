@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .data import Test, soc
-from .errors import LpvjaxError
+from .errors import DataError, LpvjaxError
 from .isothermal import DIRECTIONS, IsothermalModel
 from .scheduling import node_matrix
 
@@ -50,7 +50,7 @@ def excited_range(tests: Sequence[Test]) -> tuple[float, float]:
         z = np.concatenate(zs) if zs else np.empty(0)
         if z.size == 0:
             temps = sorted({t.temperature_c for t in tests})
-            raise LpvjaxError(
+            raise DataError(
                 f"the fit tests at {', '.join(f'{x:g}' for x in temps)} degC never {name}; the "
                 "direction-split model needs both directions at every temperature. Add a test that "
                 f"{'discharges' if sign > 0 else 'charges'}, or leave that temperature out."

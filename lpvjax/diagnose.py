@@ -60,7 +60,7 @@ from ._response import (
 from .data import Test
 from .effects import EFFECTS, Effect, ExtendedModel, effect_class, split_model
 from .trim import trim_knees
-from .errors import LpvjaxError
+from .errors import DiagnoseError as DiagnoseError
 from .model import check_temperatures
 from .ocv import OCVTable
 from .refine import refine
@@ -79,10 +79,6 @@ __all__ = [
 
 #: Candidate effects scored by default, in the order they are tried.
 DEFAULT_CANDIDATES: tuple[str, ...] = tuple(EFFECTS)
-
-
-class DiagnoseError(LpvjaxError):
-    """The model and tests cannot be diagnosed as asked (too little data, unknown effect, ...)."""
 
 
 # --------------------------------------------------------------------------

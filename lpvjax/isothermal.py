@@ -24,7 +24,7 @@ from jaxtyping import ArrayLike
 
 from . import subspace
 from .data import Test, median_period, resample, soc
-from .errors import LpvjaxError
+from .errors import DataError, FitError, LpvjaxError
 from .ocv import OCVTable, overvoltage
 from .scheduling import check_excitation, scheduling_input, spline_design, validate_knots
 from ._lti import lti_outputs
@@ -178,13 +178,13 @@ def _check_knots_covered(knots: np.ndarray, data: Sequence[Prepared]) -> None:
     zmax = max(float(p.z.max()) for p in data)
     above = knots[knots >= zmax]
     if above.size:
-        raise LpvjaxError(
+        raise DataError(
             f"soc_knots {above.tolist()} lie at or above the highest SoC in the tests ({zmax:.3f}); a "
             f"knot there is never excited. Remove them or choose knots below {zmax:.3f}."
         )
     below = knots[knots <= zmin]
     if below.size > 1:
-        raise LpvjaxError(
+        raise DataError(
             f"soc_knots {below.tolist()} all lie at or below the lowest SoC in the tests ({zmin:.3f}); "
             "their splines differ by a constant on every sample, so they cannot be told apart. Keep at "
             "most one knot at or below the lowest SoC."
@@ -268,8 +268,8 @@ def _identify_physical(proj, data, knots, period, *, order, max_order, block_row
         break
     else:
         if order is not None:
-            raise LpvjaxError(f"order {order}: {rejected[0][1]}; choose a lower order (or order=None to search).")
-        raise LpvjaxError(
+            raise FitError(f"order {order}: {rejected[0][1]}; choose a lower order (or order=None to search).")
+        raise FitError(
             f"no order from {n0} down to 1 gives real modes ({'; '.join(r[1] for r in rejected)}); check the "
             "data (OCV table, SoC drift) or identify with physical=False to see the raw model."
         )

@@ -18,7 +18,7 @@ import numpy as np
 from .campaign import Campaign
 from .coverage import KNOT_MARGIN, REST_C_RATE, Coverage, excited_range, expand_knots, identifiable_knots, tie_uncovered
 from .data import Test
-from .errors import LpvjaxError
+from .errors import DataError, FitError, LpvjaxError
 from .isothermal import DEFAULT_BLOCK_ROWS, IsothermalResult, identify_isothermal
 from .model import LPVModel, check_temperatures, from_isothermal
 from .ocv import OCVTable
@@ -182,7 +182,7 @@ def fit_campaign(
             if not bad:
                 break
             if common == 1:
-                raise LpvjaxError(f"no order gives an RC model at every temperature ({bad}); check the data.")
+                raise FitError(f"no order gives an RC model at every temperature ({bad}); check the data.")
             say(f"order {common} has no RC reading at {bad}; trying order {common - 1}")
             common -= 1
     else:
@@ -208,7 +208,7 @@ def _check_some_temperature_identifies(knots: np.ndarray, used: dict, covered: d
     where = (f"at or above the highest SoC that both directions reach ({zmax:.3f}, less {KNOT_MARGIN:g})"
              if all(k >= zmax - KNOT_MARGIN for k in lost) else "outside every temperature's data, or collinear "
              "with a lower knot below the data")
-    raise LpvjaxError(
+    raise DataError(
         f"soc_knots {lost} lie {where}, so no temperature's fit tests can identify them (SoC range exercised in "
         f"both directions: {ranges}). Remove them, or choose knots inside those ranges."
     )

@@ -56,7 +56,7 @@ from ._response import to_model as to_model
 from ._response import to_params as to_params
 from .data import Test
 from .effects import ExtendedModel, split_model
-from .errors import LpvjaxError
+from .errors import DataError
 from .model import LPVModel, check_temperatures
 from .ocv import OCVTable
 from .trim import trim_knees
@@ -186,11 +186,11 @@ def refine(
         for k in knees:
             warnings.warn(k.describe(), stacklevel=2)
     if not tests:
-        raise LpvjaxError("refine: no tests given.")
+        raise DataError("refine: no tests given.")
     base, effects = split_model(model)
     check_temperatures(base, [t.temperature_c for t in tests], extrapolate=extrapolate, what="refine")
     if not fit_base and not effects and not fit_initial_state:
-        raise LpvjaxError("refine: fit_base=False leaves nothing to fit; give an ExtendedModel with effects.")
+        raise DataError("refine: fit_base=False leaves nothing to fit; give an ExtendedModel with effects.")
     if interpolation is not None and interpolation != base.interpolation:
         base = LPVModel(base.temperatures_c, base.knots, base.log_tau, base.r_coef, base.r0_coef,
                         interpolation, base.soc_range)

@@ -73,8 +73,22 @@ def channel_names(knots: Sequence[float]) -> list[str]:
 
 
 def validate_knots(knots: ArrayLike) -> np.ndarray:
-    """Knots as a strictly increasing float64 array inside (0, 1); a :class:`DataError` says how to fix."""
-    k = np.atleast_1d(np.asarray(knots, np.float64))
+    """Knots as a strictly increasing float64 array inside (0, 1).
+
+    Args:
+        knots: SoC fractions of the spline knots.
+
+    Returns:
+        The knots as a 1-D float64 array.
+
+    Raises:
+        DataError: the knots are not numbers, not 1-D, not finite, not inside (0, 1) or not
+            strictly increasing (the message says how to fix them; CLI exit 2).
+    """
+    try:
+        k = np.atleast_1d(np.asarray(knots, np.float64))
+    except (TypeError, ValueError):
+        raise DataError(f"soc_knots {knots!r} must be numbers: SoC fractions inside (0, 1), e.g. [0.2, 0.5, 0.8].") from None
     if k.ndim != 1:
         raise DataError(f"soc_knots must be a 1-D sequence, got shape {k.shape}.")
     if not np.all(np.isfinite(k)) or np.any((k <= 0) | (k >= 1)):

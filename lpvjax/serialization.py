@@ -30,6 +30,7 @@ import numpy as np
 from ._io import atomic_write_text, clip, read_text
 from .effects import EFFECTS, ExtendedModel, split_model
 from .errors import DataWarning, LpvjaxError
+from .errors import ModelFileError as ModelFileError
 from .model import INTERPOLATIONS, LPVModel, node_matrix
 
 FORMAT = "lpvjax-model"
@@ -37,10 +38,6 @@ VERSION = 1
 _FIELDS = ("temperatures_c", "knots", "log_tau", "r_coef", "r0_coef")
 #: Time constants (s) a model file may hold: 1 ms .. 1e7 s (about 116 days).
 TAU_RANGE_S = (1e-3, 1e7)
-
-
-class ModelFileError(LpvjaxError):
-    """A model file cannot be read."""
 
 
 def save_model(model: LPVModel | ExtendedModel, path: str | os.PathLike, metadata: dict[str, Any] | None = None) -> Path:

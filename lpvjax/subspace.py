@@ -56,7 +56,9 @@ from jaxtyping import Array, Float
 
 from . import _gram
 from ._lapack_threads import single_thread_lapack
-from .errors import LpvjaxError
+from .errors import SubspaceError as SubspaceError
+from .errors import SubspaceWarning as SubspaceWarning
+from .errors import UnstableModelError as UnstableModelError
 from . import _x64 as _x64  # noqa: F401
 
 __all__ = [
@@ -79,18 +81,6 @@ PE_COND_LIMIT = 1e12
 PE_RIDGE = 1e-10
 #: Relative singular-value cutoff for the row space of ``L22`` (QR fallback path).
 _RCOND_WP = 1e-10
-
-
-class SubspaceError(LpvjaxError):
-    """Bad input to, or numerical failure of, subspace identification (message says the fix)."""
-
-
-class UnstableModelError(SubspaceError):
-    """The identified ``A`` is too unstable to fit ``B``, ``D`` and ``x0`` by simulation."""
-
-
-class SubspaceWarning(UserWarning):
-    """Subspace identification went on, but on a fallback path or with a suspicious result."""
 
 
 class SubspaceResult(eqx.Module):

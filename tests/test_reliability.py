@@ -394,9 +394,57 @@ def test_soc_knots_usage_errors(camp, tmp_path, capsys, knots, message):
 def test_validate_knots_raises_data_error():
     from lpvjax.scheduling import validate_knots
 
-    for bad in ([0.5, 1.5], [0.5, 0.3], [float("nan")]):
+    for bad in ([0.5, 1.5], [0.5, 0.3], [float("nan")], ["a", "b"], [[0.2, 0.5], [0.3]]):
         with pytest.raises(DataError):
             validate_knots(bad)
+
+
+def test_bad_soc_knots_through_the_api_exit_2(camp, tmp_path, capsys, monkeypatch):
+    """Knots that reach fit_campaign some other way than --soc-knots (a script, a wrapper) are bad input."""
+    import lpvjax.pipeline
+
+    real = lpvjax.pipeline.fit_campaign
+    monkeypatch.setattr(lpvjax.pipeline, "fit_campaign", lambda c, **k: real(c, **{**k, "soc_knots": ["x"]}))
+    assert main(["fit", str(camp), "-o", str(tmp_path / "m.json")]) == 2
+    assert "soc_knots" in capsys.readouterr().err
+
+
+def test_error_classes_and_their_exit_codes():
+    from lpvjax import errors
+    from lpvjax.diagnose import DiagnoseError
+    from lpvjax.subspace import SubspaceError, SubspaceWarning, UnstableModelError
+    from lpvjax.synthetic import CellParameterError
+    from lpvjax.synthetic.dfn import PhysicsCampaignError
+
+    # the old import paths name the classes of lpvjax.errors
+    assert (DiagnoseError, SubspaceError, UnstableModelError, CellParameterError, PhysicsCampaignError,
+            ModelFileError, SubspaceWarning) == (errors.DiagnoseError, errors.SubspaceError,
+            errors.UnstableModelError, errors.CellParameterError, errors.PhysicsCampaignError,
+            errors.ModelFileError, errors.SubspaceWarning)
+    for cls in (DataError, errors.ExcitationError, ModelFileError, SubspaceError, DiagnoseError,
+                CellParameterError, PhysicsCampaignError, LpvjaxError):
+        assert issubclass(cls, ValueError) and errors.exit_code(cls("x")) == 2, cls
+    for cls in (errors.FitError, UnstableModelError):
+        assert issubclass(cls, LpvjaxError) and errors.exit_code(cls("x")) == 1, cls
+    assert issubclass(UnstableModelError, SubspaceError)  # `except SubspaceError` still catches it
+    assert errors.exit_code(RuntimeError("x")) == 1 and errors.exit_code(KeyboardInterrupt()) == 130
+    assert errors.exit_code(FileNotFoundError("x")) == 2
+
+
+@pytest.mark.parametrize("error, code", [
+    ("FitError", 1), ("UnstableModelError", 1), ("DataError", 2), ("SubspaceError", 2), ("ExcitationError", 2),
+    ("LpvjaxError", 2)])
+def test_cli_exit_code_by_error_class(camp, tmp_path, capsys, monkeypatch, error, code):
+    import lpvjax.errors
+    import lpvjax.pipeline
+
+    def raising(*a, **k):
+        raise getattr(lpvjax.errors, error)("injected")
+
+    monkeypatch.setattr(lpvjax.pipeline, "fit_campaign", raising)
+    assert main(["fit", str(camp), "-o", str(tmp_path / "m.json")]) == code
+    err = capsys.readouterr().err
+    assert "injected" in err and "Traceback" not in err and err.count("\n") == 1
 
 
 def test_identification_error_names_temperature_and_files(camp, tmp_path, capsys, monkeypatch):

@@ -11,15 +11,11 @@ from __future__ import annotations
 import equinox as eqx
 import numpy as np
 
-from ..errors import LpvjaxError
+from ..errors import CellParameterError as CellParameterError
 from ..ocv import OCVTable, make_ocv_table
 
 from .._constants import CHARGE as CHARGE
 from .._constants import DISCHARGE as DISCHARGE
-
-
-class CellParameterError(LpvjaxError):
-    """A synthetic cell's parameters or an effect's configuration are invalid."""
 
 
 # --------------------------------------------------------------------------

@@ -41,7 +41,7 @@ import numpy as np
 
 from ..campaign import Campaign, save_campaign
 from ..data import Test, make_test
-from ..errors import LpvjaxError
+from ..errors import PhysicsCampaignError as PhysicsCampaignError
 from ..ocv import make_ocv_table
 from ._profiles import drive_cycle_profile, hppc_profile, pulse_profile, step_profile
 
@@ -57,10 +57,6 @@ CELLS = {
 }
 
 VARIANTS = (None, "hysteresis", "entropic")
-
-
-class PhysicsCampaignError(LpvjaxError):
-    """Bad settings for a physics-based campaign (the message says the fix)."""
 
 
 @dataclass(frozen=True)
