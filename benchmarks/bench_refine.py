@@ -71,7 +71,7 @@ def synthetic(args) -> None:
     n_samp = sum(t.n_samples for t in fit_tests)
     print(f"== synthetic A123-like campaign, 1 mV noise: {len(fit_tests)} fit tests, {n_samp} samples, "
           f"{n_par} parameters")
-    print(f"subspace identification {t_fit:.1f} s; refinement {res.status} in {res.n_steps} steps, "
+    print(f"subspace identification {t_fit:.1f} s; refinement {res.message} in {res.n_steps} steps, "
           f"{res.seconds:.1f} s compile+run, peak RSS {peak_rss_mb():.0f} MB (before refine {rss0:.0f} MB)\n")
     before = {s.file: s.rms_mv for s in validate_campaign(fit.model, campaign)}
     after = validate_campaign(res.model, campaign)
@@ -107,7 +107,7 @@ def holdout(args) -> None:
     res = refine(fit.model, train.select(role="fit"), train.ocv, smooth_soc=args.smooth,
                  smooth_temperature=args.smooth, max_steps=args.max_steps)
     print(f"== 15 degC held out: model grid {np.asarray(res.model.temperatures_c).tolist()} degC; "
-          f"refinement {res.status} in {res.n_steps} steps")
+          f"refinement {res.message} in {res.n_steps} steps")
     held = [t for t in campaign.tests if t.temperature_c == 15.0]
     from lpvjax.pipeline import rms_errors
 
@@ -145,7 +145,7 @@ def scipy_peer(args) -> None:
     t_sp = time.perf_counter() - t0
     print("== optimistix LM vs scipy.optimize.least_squares (trf), same residuals and Jacobian, one run")
     table([
-        ["optimistix LevenbergMarquardt", f"{res.seconds:.1f}", str(res.n_steps), f"{res.cost_after:.6f}", res.status],
+        ["optimistix LevenbergMarquardt", f"{res.seconds:.1f}", str(res.n_steps), f"{res.cost_after:.6f}", res.message],
         ["scipy least_squares trf", f"{t_sp:.1f}", f"{sp.nfev} fev / {sp.njev} jev", f"{float(np.sum(sp.fun ** 2)):.6f}",
          sp.message[:50]],
     ], ["solver", "time/s (compile incl.)", "steps", "final cost", "status"])
@@ -172,7 +172,7 @@ def speed(args) -> None:
     res = refine(fit.model, tests, campaign.ocv, max_steps=args.max_steps)
     n_par = sum(np.size(x) for x in (res.model.log_tau, res.model.r_coef, res.model.r0_coef))
     print(f"== speed: {len(tests)} tests x {tests[0].n_samples} samples, {n_par} parameters")
-    table([[res.status, str(res.n_steps), f"{res.seconds:.1f}", f"{peak_rss_mb():.0f}", f"{rss0:.0f}",
+    table([[res.message, str(res.n_steps), f"{res.seconds:.1f}", f"{peak_rss_mb():.0f}", f"{rss0:.0f}",
             ", ".join(f"{x:.3f}" for x in res.rms_after_mv)]],
           ["status", "steps", "compile+run/s", "peak RSS/MB", "RSS before/MB", "RMS after/mV (noise 1 mV)"])
 
@@ -194,7 +194,7 @@ def plett(args) -> None:
     sub = {s.temperature_c: s for s in validate_campaign(fit.model, campaign)}
     ref = {s.temperature_c: s for s in validate_campaign(res.model, campaign)}
     print(f"== real A123 (Plett) dynamic tests: order votes {fit.order_votes} -> order {fit.order}; "
-          f"identification {t_fit:.1f} s; refinement {res.status}, {res.n_steps} steps, {res.seconds:.1f} s")
+          f"identification {t_fit:.1f} s; refinement {res.message}, {res.n_steps} steps, {res.seconds:.1f} s")
     rows = []
     for r in fit.isothermal:
         T = r.model.temperature_c

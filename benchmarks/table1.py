@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     say(f"refining jointly on {len(tests)} fit tests (up to {args.max_steps} steps) ...")
     res = refine(fit.model, tests, campaign_ocv(campaign), max_steps=args.max_steps, progress=progress)
     stages.append(("joint refinement", time.perf_counter() - t0))
-    say(f"refinement: {res.status} after {res.n_steps} steps")
+    say(f"refinement: {res.message} after {res.n_steps} steps")
 
     t0 = time.perf_counter()
     before, after = validate_campaign(fit.model, campaign), validate_campaign(res.model, campaign)
@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = rms_table(before, after, campaign.temperatures, field="rms_mv_soc_5_95" if args.soc_5_95 else "rms_mv")
     span = "over SoC 5-95 %" if args.soc_5_95 else "over the whole test"
     print(f"RMS voltage error in mV {span}, open loop from rest; {what}; order {fit.order}; "
-          f"refinement {res.status} ({res.n_steps} steps)")
+          f"refinement {res.message} ({res.n_steps} steps)")
     print()
     print_table(format_rows(rows, args.digits), list(RMS_TABLE_HEADER), args.markdown)
     for name, sec in stages:

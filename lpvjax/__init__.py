@@ -46,7 +46,9 @@ from .ocv import overvoltage as overvoltage
 from .pipeline import fit_campaign as fit_campaign
 from .pipeline import validate_campaign as validate_campaign
 from .pybamm_export import to_pybamm as to_pybamm
+from .refine import RefineOptions as RefineOptions
 from .refine import RefineResult as RefineResult
+from .refine import Status as Status
 from .refine import refine as refine
 from .scheduling import check_excitation as check_excitation
 from .scheduling import scheduling_input as scheduling_input

@@ -229,20 +229,20 @@ def cmd_fit(args) -> int:
             "notes": [n for r in fit.isothermal for n in r.model.notes],
         }
 
-    model, kind, status = fit.model, "subspace", None
+    model, kind, status, message = fit.model, "subspace", None, None
     if args.refine:
         # the subspace model is kept on disk first: an interrupted or crashed refinement does not lose it
         save_model(fit.model, out, metadata("subspace", "not finished: refinement was running or interrupted"))
         _say(f"wrote the subspace model to {out}; it is replaced by the refined one when refinement ends")
         try:
-            model, kind, status = _refine_step(fit.model, campaign, args.max_steps)
+            model, kind, status, message = _refine_step(fit.model, campaign, args.max_steps)
         except KeyboardInterrupt:
             save_model(fit.model, out, metadata("subspace", "interrupted"))
             raise Interrupted(f"interrupted during refinement; {out} holds the unrefined subspace model") from None
-    save_model(model, out, metadata(kind, status))
+    save_model(model, out, metadata(kind, message))
     _say(f"identified {len(fit.isothermal)} temperatures in {time.perf_counter() - t0:.1f} s; wrote {out}")
-    if status is not None and status.startswith(("failed", "no-improvement")):
-        _say(f"lpvjax fit: refinement {status}; {out} holds the unrefined subspace model")
+    if status is not None and not status.improved:
+        _say(f"lpvjax fit: refinement {message}; {out} holds the unrefined subspace model")
         return EXIT_FAILED
     return EXIT_OK
 
@@ -250,8 +250,9 @@ def cmd_fit(args) -> int:
 def _refine_step(model, campaign, max_steps: int):
     """Joint refinement on the campaign's fit tests; prints RMS before/after per test.
 
-    Returns ``(model, kind, status)``; on a failed solve the model is the
-    starting one (``refine`` never loses it) and ``kind`` stays "subspace".
+    Returns ``(model, kind, status, message)`` (a :class:`~lpvjax.refine.Status` and its text); on
+    a failed solve the model is the starting one (``refine`` never loses it) and ``kind`` stays
+    "subspace".
     """
     from .pipeline import campaign_ocv
     from .refine import refine
@@ -264,11 +265,11 @@ def _refine_step(model, campaign, max_steps: int):
         [[s.rsplit("/", 1)[-1], f"{b:.3f}", f"{a:.3f}"] for s, b, a in zip(res.sources, res.rms_before_mv, res.rms_after_mv)],
         ["test", "RMS before/mV", "RMS after/mV"],
     )
-    _say(f"refinement: {res.status} after {res.n_steps} steps, cost {res.cost_before:.5g} -> {res.cost_after:.5g}, "
+    _say(f"refinement: {res.message} after {res.n_steps} steps, cost {res.cost_before:.5g} -> {res.cost_after:.5g}, "
          f"{res.seconds:.1f} s")
-    if res.status.startswith(("failed", "no-improvement")):
-        return model, "subspace", res.status
-    return res.model, "refined", res.status
+    if not res.status.improved:
+        return model, "subspace", res.status, res.message
+    return res.model, "refined", res.status, res.message
 
 
 def _progress_line(step: int, cost: float) -> None:
@@ -631,7 +632,7 @@ def cmd_diagnose(args) -> int:
             c, r = d.candidate(d.best), d.repair_of(d.best)
             effects.append({"name": c.name, "score": c.refit_score, "linearised_score": c.score,
                             "bic_gain": c.bic_gain, "rms_before_mv": r.rms_before_mv, "rms_after_mv": r.rms_after_mv,
-                            "parameters": r.parameters, "status": r.status,
+                            "parameters": r.parameters, "status": r.message,
                             "note": "one round; --repair adds it and looks for more"})
         stopped = None
     if args.figures:

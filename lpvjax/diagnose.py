@@ -63,7 +63,7 @@ from .trim import trim_knees
 from .errors import DiagnoseError as DiagnoseError
 from .model import check_temperatures
 from .ocv import OCVTable
-from .refine import refine
+from .refine import RefineOptions, Status, refine
 from .simulate import PAD_MULTIPLE
 
 __all__ = [
@@ -76,6 +76,9 @@ __all__ = [
     "find_effects",
     "repair",
 ]
+
+#: The refit settings of :func:`repair` (and of the confirming refits of :func:`diagnose`).
+REPAIR_OPTIONS = RefineOptions(max_steps=60, interpolation=None)
 
 #: Candidate effects scored by default, in the order they are tried.
 DEFAULT_CANDIDATES: tuple[str, ...] = tuple(EFFECTS)
@@ -468,7 +471,8 @@ def diagnose(
     max_steps: int = 40,
     confirm: int = 3,
     confirm_ratio: float = 0.25,
-    refit_steps: int = 60,
+    refit_steps: int | None = None,
+    refit_options: RefineOptions | None = None,
 ) -> Diagnosis:
     """Localise ``model``'s residual on ``tests`` and name the missing effect (or ``"none"``).
 
@@ -489,6 +493,8 @@ def diagnose(
             one with the lowest held-out RMS is named.  Effects that mimic each other in the
             linearised score are told apart here.  ``confirm=0`` names by the linearised
             criteria alone (fast, less reliable).
+        refit_options: the settings of those confirming refits (default
+            :data:`REPAIR_OPTIONS`); ``refit_steps`` (default 60) overrides its ``max_steps``.
     """
     tests, _ = trim_knees(list(tests), ocv)  # the end-of-discharge knee is outside every candidate
     fit, held = split_tests(tests)
@@ -519,8 +525,10 @@ def diagnose(
     n_eff, sse0 = effective_samples(base_fit), _sse(base_fit)
     repairs = []
     scored = [dataclasses.replace(c, significant=False) for c in scored]
+    refit = refit_options or REPAIR_OPTIONS
+    refit = refit if refit_steps is None else refit.with_(max_steps=refit_steps)
     for c in contenders:
-        r = repair(model, tests, ocv, c.name, candidate=c, max_steps=refit_steps, extra_rounds=0)
+        r = repair(model, tests, ocv, c.name, candidate=c, options=refit, extra_rounds=0)
         repairs.append(r)
         gain = 1.0 - r.rms_after_mv / r.rms_before_mv
         sse1 = _sse(r.residual_after_v[: len(fit)])
@@ -553,7 +561,8 @@ class Repair(eqx.Module):
         model: the repaired :class:`~lpvjax.effects.ExtendedModel` (the starting model if the
             refit failed; see ``status``).
         effect: the added effect's name; ``parameters`` its fitted values in SI units.
-        status: the joint refit's status (:class:`lpvjax.refine.RefineResult`).
+        status: how the joint refit ended (:class:`lpvjax.refine.Status`).
+        message: that status as text, with its reason (``RefineResult.message``).
         fit_rms_before_mv, fit_rms_after_mv: RMS error (mV) over the fit tests.
         held_rms_before_mv, held_rms_after_mv: over the held-out tests (NaN if none).
         per_test: ``(source, role, rms_before_mv, rms_after_mv)`` of every test.
@@ -564,7 +573,8 @@ class Repair(eqx.Module):
     model: object
     effect: str = eqx.field(static=True)
     parameters: dict = eqx.field(static=True)
-    status: str = eqx.field(static=True)
+    status: Status = eqx.field(static=True)
+    message: str = eqx.field(static=True)
     fit_rms_before_mv: float
     fit_rms_after_mv: float
     held_rms_before_mv: float
@@ -585,7 +595,7 @@ class Repair(eqx.Module):
         return self.held_rms_after_mv if np.isfinite(self.held_rms_after_mv) else self.fit_rms_after_mv
 
     def format(self) -> str:
-        lines = [f"repair: added {self.effect} ({self.status}); parameters: "
+        lines = [f"repair: added {self.effect} ({self.message}); parameters: "
                  + ", ".join(f"{k} = {_fmt(v)}" for k, v in self.parameters.items()),
                  f"  fit tests:      RMS {self.fit_rms_before_mv:.3f} -> {self.fit_rms_after_mv:.3f} mV"]
         if np.isfinite(self.held_rms_before_mv):
@@ -617,10 +627,9 @@ def repair(
     *,
     diagnosis: Diagnosis | None = None,
     candidate: Candidate | None = None,
-    max_steps: int = 60,
-    smooth_soc: float = 1e-3,
-    smooth_temperature: float = 1e-3,
+    options: RefineOptions | None = None,
     extra_rounds: int = 2,
+    **keywords,
 ) -> Repair:
     """Add ``effect`` to ``model``, refit the base model and every effect jointly, report the gap.
 
@@ -631,7 +640,26 @@ def repair(
     continued up to ``extra_rounds`` more times: a model left unconverged would let the next
     round credit any flexible effect with what is only more refitting.  The refit uses the fit
     tests; the gap is reported on the fit and held-out tests.
+
+    Args:
+        model: the model to repair (plain or extended).
+        tests: the campaign's tests (role ``validate`` ones are held out).
+        ocv: the OCV table.
+        effect: the effect to add: a library name or an :class:`~lpvjax.effects.Effect`.
+        diagnosis, candidate: an earlier :func:`diagnose` or scored candidate to start from.
+        options: the refit's settings (default :data:`REPAIR_OPTIONS`: 60 steps); the
+            refit always keeps the model's temperature interpolation.
+        extra_rounds: how many more refits a refit that stopped at its step limit gets.
+        **keywords: fields of :class:`~lpvjax.refine.RefineOptions` overriding ``options``
+            (``max_steps=``, ``smooth_soc=``, ``smooth_temperature=``, ...).
+
+    Returns:
+        The :class:`Repair`: the repaired model and the RMS gap (mV) before and after.
+
+    Raises:
+        DiagnoseError: no fit tests, or the model already has the effect.
     """
+    opt = (options or REPAIR_OPTIONS).with_(**keywords).with_(interpolation=None)
     tests, _ = trim_knees(list(tests), ocv)  # the end-of-discharge knee is outside every candidate
     fit, held = split_tests(tests)
     if not fit:
@@ -645,7 +673,7 @@ def repair(
         effect_class(name)
         done = None
         if diagnosis is not None and (done := diagnosis.repair_of(name)) is not None:
-            if not done.status.startswith("max-steps"):
+            if done.status != Status.MAX_STEPS:
                 return done
             start, extended = next(e for e in done.model.effects if e.name == name), done.model  # go on from it
         cand = candidate if candidate is not None and candidate.name == name else None
@@ -657,20 +685,18 @@ def repair(
             start, extended = cand.effect, cand.model  # the linearised joint step: a close start
     if start.name in [e.name for e in effects]:
         raise DiagnoseError(f"the model already has the effect {start.name!r}; repair the model without it.")
-    r = refine(extended, fit, ocv, max_steps=max_steps, smooth_soc=smooth_soc, smooth_temperature=smooth_temperature,
-               interpolation=None)
+    r = refine(extended, fit, ocv, options=opt)
     for _ in range(max(int(extra_rounds), 0)):  # an unconverged refit would leave work for a crutch effect
-        if not r.status.startswith("max-steps"):
+        if r.status != Status.MAX_STEPS:
             break
-        r = refine(r.model, fit, ocv, max_steps=max_steps, smooth_soc=smooth_soc,
-                   smooth_temperature=smooth_temperature, interpolation=None)
+        r = refine(r.model, fit, ocv, options=opt)
     repaired = r.model if isinstance(r.model, ExtendedModel) else extended
     before = residuals_v(model, fit + held, ocv)
     after = residuals_v(repaired, fit + held, ocv)
     nf = len(fit)
     per_test = tuple((t.source, t.role, _rms_mv([b]), _rms_mv([a])) for t, b, a in zip(fit + held, before, after))
     added = next(e for e in repaired.effects if e.name == start.name)
-    return Repair(repaired, start.name, added.physical(), r.status, _rms_mv(before[:nf]), _rms_mv(after[:nf]),
+    return Repair(repaired, start.name, added.physical(), r.status, r.message, _rms_mv(before[:nf]), _rms_mv(after[:nf]),
                   _rms_mv(before[nf:]), _rms_mv(after[nf:]), per_test, tuple(before), tuple(after),
                   tuple(t.time_s for t in fit + held), tuple(t.source for t in fit + held))
 
@@ -705,7 +731,7 @@ class Workflow(eqx.Module):
                         "linearised_score": c.score, "bic_gain": c.bic_gain,
                         "rms_before_mv": r.rms_before_mv, "rms_after_mv": r.rms_after_mv,
                         "fit_rms_before_mv": r.fit_rms_before_mv, "fit_rms_after_mv": r.fit_rms_after_mv,
-                        "parameters": r.parameters, "status": r.status})
+                        "parameters": r.parameters, "status": r.message})
         return out
 
     def format(self) -> str:
@@ -727,17 +753,22 @@ def find_effects(
     candidates: Sequence[str] | None = None,
     bic_margin: float = 10.0,
     min_improvement: float = 0.05,
-    max_steps: int = 60,
+    max_steps: int | None = None,
     progress=None,
     first: Diagnosis | None = None,
+    options: RefineOptions | None = None,
 ) -> Workflow:
     """Diagnose -> name -> add -> refit, repeated until nothing significant is left (or ``max_rounds``).
 
     A repair is kept only if it lowers the held-out RMS error (the fit RMS without held-out
     tests); otherwise the loop stops and says so.  ``progress`` gets one line per step.
     ``first`` is a :func:`diagnose` of ``model`` on these tests already made: the first round
-    uses it (and its confirming refit) instead of diagnosing again.
+    uses it (and its confirming refit) instead of diagnosing again.  ``options`` are the
+    settings of each round's repair refit (default :data:`REPAIR_OPTIONS`); ``max_steps``
+    (default 60) overrides its step budget.
     """
+    opt = options or REPAIR_OPTIONS
+    opt = opt if max_steps is None else opt.with_(max_steps=max_steps)
     say = progress or (lambda msg: None)
     diagnoses, repairs = [], []
     stopped = f"round limit ({max_rounds}) reached"
@@ -758,10 +789,10 @@ def find_effects(
             stopped = "no significant effect left"
             break
         say(f"round {k + 1}: {d.best} (score {d.candidate(d.best).score:.3f}); refitting jointly ...")
-        r = repair(model, tests, ocv, d.best, diagnosis=d, max_steps=max_steps)
+        r = repair(model, tests, ocv, d.best, diagnosis=d, options=opt)
         if not r.rms_after_mv < r.rms_before_mv:
             stopped = (f"adding {d.best} did not lower the RMS error after the joint refit "
-                       f"({r.rms_before_mv:.3f} -> {r.rms_after_mv:.3f} mV; {r.status}); kept the model without it")
+                       f"({r.rms_before_mv:.3f} -> {r.rms_after_mv:.3f} mV; {r.message}); kept the model without it")
             break
         repairs.append(r)
         model = r.model

@@ -28,6 +28,7 @@ returns the best model found with its status.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -41,6 +42,7 @@ import optimistix as optx
 from jaxtyping import Array
 
 from ._lapack_threads import single_thread_lapack
+from ._status import Status as Status
 from ._response import X0_SCALE, full_params, problem_residuals
 from ._response import Batch as Batch
 from ._response import Problem as Problem
@@ -62,36 +64,92 @@ from .ocv import OCVTable
 from .trim import trim_knees
 
 
-class RefineResult(eqx.Module):
-    """Outcome of :func:`refine`.
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RefineOptions:
+    """The settings of :func:`refine` (and of the refits of :func:`lpvjax.diagnose.repair`).
+
+    ``refine(model, tests, ocv, options=RefineOptions(max_steps=30))`` and
+    ``refine(model, tests, ocv, max_steps=30)`` are the same call; keywords given next to
+    ``options`` override its fields (:meth:`with_`).
+
+    Attributes:
+        smooth_soc, smooth_temperature: weights of the second-difference penalties on the log
+            parameters across SoC nodes and temperature knots (a unit penalty costs as much as
+            1 mV^2 of squared RMS).  The small defaults barely bias the fit; they remove the
+            flat directions (parameters the data do not determine) in which LM otherwise
+            creeps without meeting its tolerance.
+        fit_initial_state: also fit each test's initial branch voltages (V).  Off by default:
+            campaign tests start after a long rest (zero branch voltages), which is also how
+            they are validated; a free initial state there lets a very slow branch absorb
+            offsets (hysteresis, OCV error) that a zero-state simulation then shows.
+        max_steps: Levenberg-Marquardt step budget.
+        rtol, atol: optimistix convergence tolerances (relative; absolute, in units of the cost).
+        extrapolate: allow test temperatures outside the model's grid.
+        interpolation: temperature interpolation of the refined model (``"arrhenius"`` or
+            ``"linear"``, see :class:`~lpvjax.model.LPVModel`); ``None`` keeps the starting
+            model's.  Arrhenius needs positive resistances, which the log parameterisation
+            guarantees, so a subspace model that fell back to linear interpolation becomes
+            Arrhenius here.
+        progress: ``True`` prints ``step``/``cost`` as it goes; a callable gets ``(step, cost)``
+            (pass the same function across calls: another one compiles the solve again).
+        fit_base: ``False`` keeps the base model fixed and fits only the effects (and the
+            initial states if asked): a few parameters, fast.
+        trim_knee: leave out each test's end-of-discharge knee (:mod:`lpvjax.trim`), as
+            identification does; each trim is warned.
+    """
+
+    smooth_soc: float = 1e-3
+    smooth_temperature: float = 1e-3
+    fit_initial_state: bool = False
+    max_steps: int = 100
+    rtol: float = 1e-4
+    atol: float = 1e-6
+    extrapolate: bool = False
+    interpolation: str | None = "arrhenius"
+    progress: bool | Callable[[int, float], None] = False
+    fit_base: bool = True
+    trim_knee: bool = True
+
+    def with_(self, **changes) -> RefineOptions:
+        """A copy with ``changes`` (field names of this class; anything else is a ``TypeError``)."""
+        return dataclasses.replace(self, **changes) if changes else self
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RefineResult:
+    """Outcome of :func:`refine` (a host-side report, not a pytree).
 
     Attributes:
         model: the refined model (the best found; the input model if nothing improved it).
         initial_states_v: estimated initial branch voltages per test (V), shape (n_tests, n).
         rms_before_mv, rms_after_mv: open-loop RMS error (mV) per test before and after.
         sources: the test of each RMS entry.
-        status: ``"converged"``, ``"max-steps"``, ``"failed: ..."`` or ``"no-improvement"``.
+        status: how the solve ended (:class:`Status`; compares equal to ``"converged"``, ...).
+        message: the status as text, with the reason: ``"converged"``, ``"max-steps"``,
+            ``"failed: ..."`` or ``"no-improvement (...)"``.
         n_steps: LM steps taken.
         cost_before, cost_after: the least-squares cost (squared RMS in mV plus penalties).
-        seconds: wall time of the solve, compile included.
+        seconds: wall time of the solve (s), compile included.
         notes: warnings raised while setting up the problem.
     """
 
-    model: LPVModel
+    model: LPVModel | ExtendedModel
     initial_states_v: np.ndarray
     rms_before_mv: np.ndarray
     rms_after_mv: np.ndarray
-    sources: tuple[str, ...] = eqx.field(static=True)
-    status: str = eqx.field(static=True)
+    sources: tuple[str, ...]
+    status: Status
+    message: str
     n_steps: int
     cost_before: float
     cost_after: float
     seconds: float
-    notes: tuple[str, ...] = eqx.field(static=True, default=())
+    notes: tuple[str, ...] = ()
 
     @property
     def converged(self) -> bool:
-        return self.status == "converged"
+        """Whether the solver met its tolerances."""
+        return self.status == Status.CONVERGED
 
 
 @eqx.filter_jit
@@ -105,16 +163,20 @@ def _cost_and_rms(free: RefineParams, prob: Problem) -> tuple[Array, Array]:
     return jnp.sum(res**2), rms
 
 
-_progress_sink: list[Callable[[int, float], None]] = []
+@dataclasses.dataclass(frozen=True)
+class _Progress:
+    """The LM ``verbose`` hook: hands ``(step, cost)`` to ``report`` from inside the jitted solve.
 
+    Equal for the same ``report``, so the compiled solve is reused across calls with it.
+    """
 
-def _emit(step, cost) -> None:
-    for f in _progress_sink:
-        f(int(step), float(cost))
+    report: Callable[[int, float], None]
 
+    def __call__(self, **kw) -> None:
+        jax.debug.callback(self._emit, kw["num_steps"][1], kw["loss_last_accepted_step"][1])
 
-def _verbose(**kw) -> None:
-    jax.debug.callback(_emit, kw["num_steps"][1], kw["loss_last_accepted_step"][1])
+    def _emit(self, step, cost) -> None:
+        self.report(int(step), float(cost))
 
 
 def _print_progress(step: int, cost: float) -> None:
@@ -133,18 +195,9 @@ def refine(
     tests: Sequence[Test],
     ocv: OCVTable,
     *,
+    options: RefineOptions | None = None,
     weights: Sequence[float] | None = None,
-    smooth_soc: float = 1e-3,
-    smooth_temperature: float = 1e-3,
-    fit_initial_state: bool = False,
-    max_steps: int = 100,
-    rtol: float = 1e-4,
-    atol: float = 1e-6,
-    extrapolate: bool = False,
-    interpolation: str | None = "arrhenius",
-    progress: bool | Callable[[int, float], None] = False,
-    fit_base: bool = True,
-    trim_knee: bool = True,
+    **keywords,
 ) -> RefineResult:
     """Refine ``model`` on ``tests`` (all temperatures jointly) by Levenberg-Marquardt.
 
@@ -153,85 +206,72 @@ def refine(
             :class:`~lpvjax.effects.ExtendedModel` (its effects are fitted jointly); unchanged.
         tests: the tests to fit, at temperatures inside the model's grid.
         ocv: the OCV table.
+        options: the settings (:class:`RefineOptions`; default ``RefineOptions()``).
         weights: one non-negative weight per test (default 1); 0 excludes a test.
-        smooth_soc, smooth_temperature: weights of the second-difference
-            penalties on the log parameters across SoC nodes and temperature
-            knots (a unit penalty costs as much as 1 mV^2 of squared RMS).  The
-            small defaults barely bias the fit; they remove the flat directions
-            (parameters the data do not determine) in which LM otherwise creeps
-            without meeting its tolerance.
-        fit_initial_state: also fit each test's initial branch voltages.  Off by
-            default: campaign tests start after a long rest (zero branch
-            voltages), which is also how they are validated; a free initial
-            state there lets a very slow branch absorb offsets (hysteresis, OCV
-            error) that a zero-state simulation then shows.
-        max_steps: LM step budget.
-        rtol, atol: optimistix convergence tolerances.
-        extrapolate: allow test temperatures outside the model's grid.
-        interpolation: temperature interpolation of the refined model
-            (``"arrhenius"`` or ``"linear"``, see :class:`LPVModel`); ``None``
-            keeps the starting model's.  Arrhenius needs positive resistances,
-            which the log parameterisation guarantees, so a subspace model that
-            fell back to linear interpolation becomes Arrhenius here.
-        progress: True prints ``step``/``cost`` as it goes; a callable gets ``(step, cost)``.
-        fit_base: False keeps the base model fixed and fits only the effects (and the
-            initial states if asked): a few parameters, fast; how the discrepancy
-            workflow scores a candidate effect.
-        trim_knee: leave out each test's end-of-discharge knee (:mod:`lpvjax.trim`), as
-            identification does; each trim is warned.
+        **keywords: fields of :class:`RefineOptions` (``max_steps=30``, ``smooth_soc=...``,
+            ``progress=True``, ...), overriding those of ``options``.
+
+    Returns:
+        The :class:`RefineResult`: the best model found, its :class:`Status` and message, and
+        the RMS errors (mV) per test before and after.
+
+    Raises:
+        DataError: no tests, nothing to fit, or bad weights or temperatures (an unconverged or
+            failed solve is not raised: it is the result's ``status``).
+        TypeError: a keyword that is not a field of :class:`RefineOptions`.
     """
+    opt = (options or RefineOptions()).with_(**keywords)
     tests = list(tests)
-    if trim_knee:
+    if opt.trim_knee:
         tests, knees = trim_knees(tests, ocv)
         for k in knees:
             warnings.warn(k.describe(), stacklevel=2)
     if not tests:
         raise DataError("refine: no tests given.")
     base, effects = split_model(model)
-    check_temperatures(base, [t.temperature_c for t in tests], extrapolate=extrapolate, what="refine")
-    if not fit_base and not effects and not fit_initial_state:
+    check_temperatures(base, [t.temperature_c for t in tests], extrapolate=opt.extrapolate, what="refine")
+    if not opt.fit_base and not effects and not opt.fit_initial_state:
         raise DataError("refine: fit_base=False leaves nothing to fit; give an ExtendedModel with effects.")
-    if interpolation is not None and interpolation != base.interpolation:
+    if opt.interpolation is not None and opt.interpolation != base.interpolation:
         base = LPVModel(base.temperatures_c, base.knots, base.log_tau, base.r_coef, base.r0_coef,
-                        interpolation, base.soc_range)
+                        opt.interpolation, base.soc_range)
     model = ExtendedModel(base, effects) if effects else base
     notes: list[str] = []
     params_all = to_params(model, len(tests), notes)
     for msg in notes:
         warnings.warn(msg, stacklevel=2)
-    batch = make_batch(tests, ocv, weights, extrapolate, model)
-    params0, prob = make_problem(params_all, batch, ocv, smooth_soc=smooth_soc,
-                                 smooth_temperature=smooth_temperature, fit_initial_state=fit_initial_state,
-                                 fit_base=fit_base)
-    report = _print_progress if progress is True else (progress if callable(progress) else None)
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()),
-                                     verbose=_verbose if report else False)
+    batch = make_batch(tests, ocv, weights, opt.extrapolate, model)
+    params0, prob = make_problem(params_all, batch, ocv, smooth_soc=opt.smooth_soc,
+                                 smooth_temperature=opt.smooth_temperature,
+                                 fit_initial_state=opt.fit_initial_state, fit_base=opt.fit_base)
+    report = _print_progress if opt.progress is True else (opt.progress if callable(opt.progress) else None)
+    solver = optx.LevenbergMarquardt(rtol=opt.rtol, atol=opt.atol, linear_solver=lx.Normal(lx.Cholesky()),
+                                     verbose=_Progress(report) if report else False)
     t0 = time.perf_counter()
     cost0, rms0 = (float(x) if x.ndim == 0 else np.asarray(x) for x in _cost_and_rms(params0, prob))
-    _progress_sink[:] = [report] if report else []
     try:
         with single_thread_lapack():
-            sol = _solve(solver, params0, prob, int(max_steps))
+            sol = _solve(solver, params0, prob, int(opt.max_steps))
         p_best = sol.value
         n_steps = int(sol.stats["num_steps"])
         if sol.result == optx.RESULTS.successful:
-            status = "converged"
+            status, message = Status.CONVERGED, "converged"
         elif sol.result == optx.RESULTS.nonlinear_max_steps_reached:
-            status = "max-steps"
+            status, message = Status.MAX_STEPS, "max-steps"
         else:
-            status = f"failed: {sol.result}"
+            status, message = Status.FAILED, f"failed: {sol.result}"
         cost1, rms1 = (float(x) if x.ndim == 0 else np.asarray(x) for x in _cost_and_rms(p_best, prob))
     except Exception as e:  # noqa: BLE001 - a failure inside the solve must not lose the starting model
-        p_best, n_steps, status, cost1, rms1 = params0, 0, f"failed: {type(e).__name__}: {e}", cost0, rms0
-    finally:
-        _progress_sink.clear()
+        p_best, n_steps, cost1, rms1 = params0, 0, cost0, rms0
+        status, message = Status.FAILED, f"failed: {type(e).__name__}: {e}"
     if not np.isfinite(cost1) or cost1 > cost0:
-        status = f"no-improvement ({status})"
+        status, message = Status.NO_IMPROVEMENT, f"no-improvement ({message})"
         p_best, cost1, rms1 = params0, cost0, rms0
     seconds = time.perf_counter() - t0
     p_best = p_best if prob.frozen is None else eqx.combine(p_best, prob.frozen)
-    x0 = np.asarray(p_best.x0) * X0_SCALE if fit_initial_state else np.zeros((len(tests), model.order))
+    x0 = np.asarray(p_best.x0) * X0_SCALE if opt.fit_initial_state else np.zeros((len(tests), model.order))
     return RefineResult(
-        to_model(p_best, model), x0, rms0, rms1, batch.sources, status, n_steps, cost0, cost1, seconds,
-        tuple(notes),
+        model=to_model(p_best, model), initial_states_v=x0, rms_before_mv=rms0, rms_after_mv=rms1,
+        sources=batch.sources, status=status, message=message, n_steps=n_steps, cost_before=cost0,
+        cost_after=cost1, seconds=seconds, notes=tuple(notes),
     )

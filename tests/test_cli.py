@@ -64,12 +64,14 @@ def test_failed_refinement_exit_1_keeps_subspace_model(small_campaign, tmp_path,
     import importlib
 
     refine_module = importlib.import_module("lpvjax.refine")  # the module, not the re-exported function
+    Status = refine_module.Status
 
     real = refine_module.refine
 
     def failing(model, tests, ocv, **kw):
         res = real(model, tests, ocv, **{**kw, "max_steps": 1})
-        return type(res)(**{**{f: getattr(res, f) for f in res.__dataclass_fields__}, "status": "failed: injected"})
+        fields = {f: getattr(res, f) for f in res.__dataclass_fields__}
+        return type(res)(**{**fields, "status": Status.FAILED, "message": "failed: injected"})
 
     monkeypatch.setattr(refine_module, "refine", failing)
     out = tmp_path / "f.json"

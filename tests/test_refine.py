@@ -11,7 +11,8 @@ from lpvjax.data import make_test, soc
 from lpvjax.errors import LpvjaxError
 from lpvjax.model import LPVModel
 from lpvjax.ocv import make_ocv_table
-from lpvjax.refine import local_parameters, make_batch, refine, to_model, to_params
+import lpvjax
+from lpvjax.refine import RefineOptions, Status, local_parameters, make_batch, refine, to_model, to_params
 from lpvjax.simulate import lpv_overvoltage, sample_periods, simulate
 
 KNOTS = np.array([0.3, 0.6])
@@ -103,6 +104,24 @@ def test_unconverged_solve_keeps_best_and_says_so():
     assert res.status == "max-steps" and res.n_steps == 2 and not res.converged
     # two LM steps from a perturbed start make real progress (not only the fallback's "no worse")
     assert res.cost_after < 0.9 * res.cost_before
+    assert res.status is Status.MAX_STEPS and res.message == "max-steps" and res.status.improved
+    # the same call through an options object, a keyword overriding one of its fields, and a progress callback
+    seen = []
+    again = refine(start, tests, OCV, options=RefineOptions(max_steps=5, smooth_soc=2e-3), max_steps=2,
+                   progress=lambda step, cost: seen.append((step, cost)))
+    assert again.status is Status.MAX_STEPS and again.n_steps == 2
+    assert again.cost_after == pytest.approx(refine(start, tests, OCV, max_steps=2, smooth_soc=2e-3).cost_after)
+    assert seen and all(np.isfinite(c) for _, c in seen)
+    with pytest.raises(TypeError):
+        refine(start, tests, OCV, max_step=2)  # a misspelt option is not silently ignored
+
+
+def test_status_is_a_string_enumeration():
+    assert Status.CONVERGED == "converged" and f"{Status.NO_IMPROVEMENT}" == "no-improvement"
+    assert str(Status.FAILED) == "failed" and Status("max-steps") is Status.MAX_STEPS
+    assert [s.improved for s in Status] == [True, True, False, False]
+    assert lpvjax.Status is Status and lpvjax.RefineOptions is RefineOptions
+    assert RefineOptions().with_(max_steps=3) == RefineOptions(max_steps=3)
 
 
 def test_refine_bad_input():
