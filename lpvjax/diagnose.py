@@ -13,7 +13,7 @@
   until nothing significant is left.
 
 Scoring and significance.  Every candidate is first scored cheaply by a
-linearised joint refit (variable projection, :class:`_Linearisation`); the
+linearised joint refit (variable projection, :mod:`lpvjax._scoring`); the
 best few with a positive score and a positive information criterion are then
 *confirmed* by a full joint refit (:func:`repair`).  An effect is named only
 if, after its refit, all hold:
@@ -42,29 +42,21 @@ import dataclasses
 from collections.abc import Sequence
 
 import equinox as eqx
-import jax
-import jax.numpy as jnp
 import numpy as np
-from jax.flatten_util import ravel_pytree
 
-from ._lapack_threads import single_thread_lapack
-from ._response import (
-    RefineParams,
-    batch_response_jit,
-    make_batch,
-    make_problem,
-    problem_residuals,
-    to_model,
-    to_params,
-)
+from ._scoring import Candidate as Candidate
+from ._scoring import _Linearisation, _rms_mv, _sse
+from ._scoring import effective_samples as effective_samples
+from ._scoring import residuals_v as residuals_v
+from ._scoring import score_candidate as score_candidate
+from ._scoring import split_tests as split_tests
 from .data import Test
 from .effects import EFFECTS, Effect, ExtendedModel, effect_class, split_model
-from .trim import trim_knees
 from .errors import DiagnoseError as DiagnoseError
 from .model import check_temperatures
 from .ocv import OCVTable
 from .refine import RefineOptions, Status, refine
-from .simulate import PAD_MULTIPLE
+from .trim import trim_knees
 
 __all__ = [
     "Candidate",
@@ -82,294 +74,6 @@ REPAIR_OPTIONS = RefineOptions(max_steps=60, interpolation=None)
 
 #: Candidate effects scored by default, in the order they are tried.
 DEFAULT_CANDIDATES: tuple[str, ...] = tuple(EFFECTS)
-
-
-# --------------------------------------------------------------------------
-# residuals
-
-
-def split_tests(tests: Sequence[Test]) -> tuple[list[Test], list[Test]]:
-    """``(fit, held_out)``: tests with role ``validate`` are held out; OCV tests are left out."""
-    fit = [t for t in tests if t.role not in ("validate", "ocv-test")]
-    held = [t for t in tests if t.role == "validate"]
-    return fit, held
-
-
-def residuals_v(model, tests: Sequence[Test], ocv: OCVTable) -> list[np.ndarray]:
-    """Measured minus simulated voltage (V) of every test, from rest, at its soak temperature."""
-    if not tests:
-        return []
-    batch = make_batch(tests, ocv, None, False, model, pad_multiple=PAD_MULTIPLE)
-    y = np.asarray(batch_response_jit(to_params(model, len(tests)), batch, ocv))
-    meas = np.asarray(batch.y)
-    return [meas[e, : t.n_samples] - y[e, : t.n_samples] for e, t in enumerate(tests)]
-
-
-def _rms_mv(res: Sequence[np.ndarray]) -> float:
-    if not res:
-        return float("nan")
-    return 1e3 * float(np.sqrt(np.mean(np.concatenate(res) ** 2)))
-
-
-def _sse(res: Sequence[np.ndarray]) -> float:
-    return float(sum(np.sum(r**2) for r in res))
-
-
-def effective_samples(res: Sequence[np.ndarray]) -> float:
-    """``sum N (1 - rho) / (1 + rho)`` over tests; ``rho`` the lag-1 autocorrelation (at least 0)."""
-    total = 0.0
-    for r in res:
-        r = r - r.mean()
-        den = float(np.dot(r, r))
-        rho = float(np.dot(r[1:], r[:-1]) / den) if den > 0 else 0.0
-        rho = min(max(rho, 0.0), 1.0 - 1e-9)
-        total += max(r.size * (1.0 - rho) / (1.0 + rho), 1.0)
-    return total
-
-
-# --------------------------------------------------------------------------
-# candidates
-
-
-class Candidate(eqx.Module):
-    """One candidate effect's score.
-
-    Attributes:
-        name: the effect's library name.
-        summary: what it models, one line.
-        score: the relative fall of the held-out RMS error (the fit tests' when there are no
-            held-out tests) when the effect is fitted to the residual: 0.3 = 30 % less.
-        significant: whether it passes both significance tests (module docstring).
-        bic_gain: ``N_eff ln(SSE_before / SSE_after) - k ln N_eff`` on the fit tests.
-        n_parameters: ``k``.
-        fit_rms_before_mv, fit_rms_after_mv: RMS error (mV) on the fit tests.
-        held_rms_before_mv, held_rms_after_mv: on the held-out tests (NaN if none).
-        parameters: the fitted effect's parameters in SI units.
-        effect: the fitted effect (starting point of :func:`repair`); ``None`` if skipped.
-        skipped: why it was not scored (the data cannot identify it), or ``None``.
-        model: the model the score was simulated with (base after the linearised step, plus
-            the effect); ``None`` if skipped.
-        refit_score, refit_bic_gain: for the contenders that :func:`diagnose` confirmed by a
-            full joint refit, the relative fall of the held-out RMS and the information
-            criterion after it (NaN otherwise); ``significant`` then refers to them.
-        ablation_gain: how much worse the refitted model is without the effect (relative
-            held-out RMS): the part of the gain the effect itself carries, not the refit of the
-            rest.
-    """
-
-    name: str = eqx.field(static=True)
-    summary: str = eqx.field(static=True)
-    score: float
-    significant: bool
-    bic_gain: float
-    n_parameters: int
-    fit_rms_before_mv: float
-    fit_rms_after_mv: float
-    held_rms_before_mv: float
-    held_rms_after_mv: float
-    parameters: dict = eqx.field(static=True)
-    effect: Effect | None
-    skipped: str | None = eqx.field(static=True, default=None)
-    model: object = None
-    refit_score: float = float("nan")
-    refit_bic_gain: float = float("nan")
-    ablation_gain: float = float("nan")
-
-    def to_dict(self) -> dict:
-        out = {k: getattr(self, k) for k in ("name", "score", "refit_score", "significant", "bic_gain",
-                                              "refit_bic_gain", "ablation_gain", "n_parameters",
-                                              "fit_rms_before_mv", "fit_rms_after_mv", "held_rms_before_mv",
-                                              "held_rms_after_mv", "skipped")}
-        out["parameters"] = self.parameters
-        return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in out.items()}
-
-
-class _Linearisation:
-    """What a refit of the model's own parameters could absorb, linearised, on the fit tests.
-
-    ``J`` is the Jacobian of the refinement residuals
-    (:func:`lpvjax._response.problem_residuals`) with respect to the relative changes ``d`` of the model's branch and series resistances at the SoC
-    nodes (``R -> R (1 + d)``: the over-voltage is linear in the resistances for tests at
-    the temperature knots, as fit tests are, so that step is exact up to the small
-    smoothness penalties), ``J = U S V^T``.  A candidate effect is fitted to ``P (r - g)``:
-    its residual with the part the resistances could absorb projected off (variable
-    projection, ``P = I - U U^T``); then the resistances take the matching least-squares
-    step.  Time constants are left out (their steps are far from linear: including them
-    made the scores worse) and so are effects already in the model; the confirming refit
-    (:func:`repair`) frees them all.  One Jacobian serves every candidate.
-    """
-
-    def __init__(self, model, fit: list[Test], ocv: OCVTable):
-        self.model, self.ocv = model, ocv
-        self.base, self.effects = split_model(model)
-        self.params = to_params(model, len(fit))
-        self.batch = make_batch(fit, ocv, None, False, model)
-        spec = RefineParams(False, True, True, False, tuple(jax.tree.map(lambda _: False, e) for e in self.effects))
-        free, prob = make_problem(self.params, self.batch, ocv, free_spec=spec)
-        self.free_r, self.prob_r = free, prob
-        flat, self.unravel = ravel_pytree(free)
-        self.flat = flat
-        jac = np.asarray(_jacobian(flat, self.unravel, prob))
-        u, sv, vt = np.linalg.svd(jac, full_matrices=False)
-        keep = sv > 1e-9 * sv[0] if sv.size else sv > 0
-        self.u, self.vt, self.sv = jnp.asarray(u[:, keep]), jnp.asarray(vt[keep]), jnp.asarray(sv[keep])
-
-    def fit_effect(self, start: Effect, max_steps: int, project: bool = True):
-        """``(effect, resistance step, predicted cost)``: the effect fitted to the projected residual
-        (to the raw residual, with a zero step, when not ``project``)."""
-        params = eqx.tree_at(lambda p: p.effects, self.params, self.params.effects + (start,))
-        free, prob = make_problem(params, self.batch, self.ocv, fit_base=False,
-                                  free_effects=[False] * len(self.effects) + [True])
-        x, unravel = ravel_pytree(free)
-        with single_thread_lapack():
-            u = self.u if project else jnp.zeros_like(self.u)  # same shapes: no new compile
-            x, cost = _small_lm(lambda v: _projected_normal(v, unravel, prob, u), np.asarray(x), max_steps)
-        sol = unravel(jnp.asarray(x))
-        fitted = eqx.combine(sol, prob.frozen)
-        if not project:
-            return fitted.effects[-1], jnp.zeros(self.flat.shape), cost
-        w = problem_residuals(sol, prob)
-        step = -(self.vt.T @ ((self.u.T @ w) / self.sv))
-        return fitted.effects[-1], step, cost
-
-    def model_with(self, effect: Effect, step, fraction: float):
-        """The model after ``fraction`` of the resistance step (``R (1 + fraction d)``, at least
-        ``R / 10``), with ``effect`` added."""
-        factor = jnp.maximum(1.0 + fraction * step, 0.1)
-        moved = eqx.combine(self.unravel(self.flat + jnp.log(factor)), self.prob_r.frozen)
-        return to_model(eqx.tree_at(lambda p: p.effects, moved, tuple(moved.effects) + (effect,)), self.model)
-
-
-@eqx.filter_jit
-def _jacobian(flat, unravel, prob):
-    """Jacobian with respect to relative resistance changes (= with respect to log resistances)."""
-    return jax.jacfwd(lambda v: problem_residuals(unravel(v), prob))(flat)
-
-
-def _project(w, u):
-    return w - u @ (u.T @ w)
-
-
-@eqx.filter_jit
-def _projected_normal(flat, unravel, prob, u):
-    """``(cost, J^T J, J^T r)`` of the projected residual ``r`` at the effect parameters ``flat``."""
-
-    def res(v):
-        return _project(problem_residuals(unravel(v), prob), u)
-
-    r = res(flat)
-    jac = jax.jacfwd(res)(flat)
-    return r @ r, jac.T @ jac, jac.T @ r
-
-
-def _small_lm(normal, x: np.ndarray, max_steps: int, rtol: float = 1e-6) -> tuple[np.ndarray, float]:
-    """Levenberg-Marquardt on the host for a few parameters, over a jitted ``normal(x)``.
-
-    Scoring a candidate effect fits at most a dozen parameters; a host loop around one
-    jitted value-and-Jacobian compiles in about a fifth of the time of an
-    ``optimistix.least_squares`` solve of the same problem (measured: 2 s against 10 s for
-    hysteresis), and every candidate needs its own compile.  Refits of whole models use
-    optimistix (:func:`lpvjax.refine`).  Returns ``(x, cost)``; never worse than the start.
-    """
-    cost, a, g = (np.asarray(t) for t in normal(x))
-    mu = 1e-3
-    for _ in range(max_steps):
-        scale = np.where(np.diag(a) > 0, np.diag(a), 1.0)
-        try:
-            step = -np.linalg.solve(a + mu * np.diag(scale), g)
-        except np.linalg.LinAlgError:
-            mu *= 10.0
-            continue
-        c1, a1, g1 = (np.asarray(t) for t in normal(x + step))
-        if np.isfinite(c1) and c1 < cost:
-            done = (cost - c1) <= rtol * cost
-            x, cost, a, g = x + step, c1, a1, g1
-            mu = max(mu / 3.0, 1e-12)
-            if done:
-                break
-        else:
-            mu *= 4.0
-            if mu > 1e10:
-                break
-    return x, float(cost)
-
-
-def _check_enough(fit: list[Test], k: int, name: str) -> None:
-    n = sum(t.n_samples for t in fit)
-    need = max(500, 50 * k)
-    if n < need:
-        raise DiagnoseError(
-            f"the fit tests hold {n} samples in all; scoring {name!r} ({k} parameters) needs at least {need}. "
-            "Add fit tests (or longer ones) before diagnosing."
-        )
-
-
-def score_candidate(
-    model,
-    name: str,
-    fit: list[Test],
-    held: list[Test],
-    ocv: OCVTable,
-    *,
-    linear: _Linearisation | None = None,
-    base_fit: list[np.ndarray] | None = None,
-    base_held: list[np.ndarray] | None = None,
-    bic_margin: float = 10.0,
-    min_improvement: float = 0.05,
-    max_steps: int = 40,
-    strict: bool = True,
-) -> Candidate:
-    """Score effect ``name`` for ``model``: a linearised joint refit on ``fit``, judged on ``held``.
-
-    The effect is fitted from each of its starts to the residual that the model's own
-    parameters cannot absorb (:class:`_Linearisation`) and the base takes the matching
-    Gauss-Newton step (or half of it); it is also fitted alone to the raw residual; whichever
-    of the three fits the fit tests best when simulated gives the score.  Every RMS reported is from simulating that model.  With
-    ``strict`` an effect these tests cannot identify is an error, otherwise it comes back
-    ``skipped`` with the reason."""
-    cls = effect_class(name)
-    base, effects = split_model(model)
-    if name in [e.name for e in effects]:
-        raise DiagnoseError(f"the model already has the effect {name!r}; score another one.")
-    probe = cls.starts(base)[0]
-    _check_enough(fit, probe.n_parameters, name)
-    reason = probe.check_data(fit)
-    if reason is not None:
-        if strict:
-            raise DiagnoseError(f"cannot score {name!r} on these tests: {reason}")
-        nan = float("nan")
-        return Candidate(name, cls.summary, 0.0, False, nan, probe.n_parameters, nan, nan, nan, nan, {}, None,
-                         reason)
-    linear = _Linearisation(model, fit, ocv) if linear is None else linear
-    base_fit = residuals_v(model, fit, ocv) if base_fit is None else base_fit
-    base_held = residuals_v(model, held, ocv) if base_held is None else base_held
-    starts = cls.starts(base)
-    fitted, step, _ = min((linear.fit_effect(st, max_steps) for st in starts), key=lambda r: r[2])
-    alone, _, _ = min((linear.fit_effect(st, max_steps, project=False) for st in starts), key=lambda r: r[2])
-    trials = []
-    for effect, fraction in ((fitted, 1.0), (fitted, 0.5), (alone, 0.0)):  # with the base step, or alone
-        cand = linear.model_with(effect, step, fraction)
-        res = residuals_v(cand, fit, ocv)
-        if np.isfinite(sse := _sse(res)):
-            trials.append((sse, fraction, cand, res))
-    if not trials:
-        nan = float("nan")
-        return Candidate(name, cls.summary, -np.inf, False, nan, probe.n_parameters, _rms_mv(base_fit), nan,
-                         _rms_mv(base_held), nan, {}, None, "its fit diverged (non-finite simulation)")
-    sse1, _, ext, after_fit = min(trials, key=lambda x: x[0])
-    after_held = residuals_v(ext, held, ocv)
-    sse0 = _sse(base_fit)
-    n_eff = effective_samples(base_fit)
-    k = fitted.n_parameters
-    bic = n_eff * float(np.log(sse0 / max(sse1, 1e-300))) - k * float(np.log(n_eff))
-    fit0, fit1 = _rms_mv(base_fit), _rms_mv(after_fit)
-    held0, held1 = _rms_mv(base_held), _rms_mv(after_held)
-    score = 1.0 - (held1 / held0 if held else fit1 / fit0)
-    score = score if np.isfinite(score) else -np.inf
-    significant = bool(bic > bic_margin and score >= min_improvement)
-    added = ext.effects[-1]
-    return Candidate(name, cls.summary, float(score), significant, float(bic), int(k), fit0, fit1, held0, held1,
-                     added.physical(), added, model=ext)
 
 
 # --------------------------------------------------------------------------
