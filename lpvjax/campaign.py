@@ -21,12 +21,16 @@ from pathlib import Path
 import equinox as eqx
 import numpy as np
 
-from .data import MAX_COULOMBIC_EFFICIENCY, ROLES, Test, make_test
+from .data import MAX_COULOMBIC_EFFICIENCY, ROLES, Test, _make_csv_test
 from ._io import EXCERPT_CHARS, atomic_write_text, excerpt, read_text
 from .errors import DataError, DataWarning
 from .ocv import OCVTable, check_ocv_values, make_ocv_table
 
 TEST_COLUMNS = ("time_s", "current_a", "voltage_v")
+#: Columns of a current-profile CSV (:func:`read_profile_csv`, ``lpvjax simulate``; DATA_FORMAT.md).
+PROFILE_COLUMNS = ("time_s", "current_a")
+#: Stands in for the voltage (V) of a profile without one (never written out).
+_PLACEHOLDER_V = 3.0
 OCV_COLUMNS = ("soc", "temperature_c", "ocv_v")
 _DATASET_KEYS = ("file", "temperature_c", "initial_soc", "role", "capacity_ah", "coulombic_efficiency")
 
@@ -351,16 +355,92 @@ def read_test_csv(
     """Read one test CSV into a validated :class:`Test` (``scalars`` as for ``make_test``; ``progress``
     as for :func:`read_csv_columns`)."""
     cols = read_csv_columns(path, TEST_COLUMNS, optional=("temperature_c",), progress=progress)
-    return make_test(
+    return _make_csv_test(
         cols["time_s"],
         cols["current_a"],
         cols["voltage_v"],
         measured_temperature_c=cols.get("temperature_c"),
         source=str(path),
-        _csv_rows=True,
-        _where=_where,
+        where=_where,
         **scalars,
     )
+
+
+def read_profile_csv(
+    path: str | os.PathLike,
+    *,
+    temperature_c: float | None,
+    initial_soc: float,
+    capacity_ah: float,
+    coulombic_efficiency: float = 1.0,
+) -> tuple[Test, bool]:
+    """Read a current-profile CSV (``time_s,current_a`` and optionally ``voltage_v``, ``temperature_c``).
+
+    What ``lpvjax simulate PROFILE.csv`` reads: a profile to simulate, with or without a
+    measured voltage to compare with.
+
+    Args:
+        path: the CSV file.
+        temperature_c: the soak temperature (degC); ``None`` takes the median of the file's
+            ``temperature_c`` column.
+        initial_soc: SoC at the first sample (fraction, 0..1).
+        capacity_ah: the cell's capacity (Ah).
+        coulombic_efficiency: charge efficiency (fraction).
+
+    Returns:
+        ``(test, has_voltage)``: a validated :class:`~lpvjax.data.Test` of role ``validate`` (its
+        ``voltage_v`` is a placeholder when the file has none) and whether ``voltage_v`` was measured.
+
+    Raises:
+        DataError: a missing file or column, a malformed value (naming the line), or no
+            temperature (neither ``temperature_c`` nor a ``temperature_c`` column).
+    """
+    path = Path(path)
+    cols = read_csv_columns(path, PROFILE_COLUMNS, optional=("voltage_v", "temperature_c"))
+    measured_t = cols.get("temperature_c")
+    if temperature_c is None:
+        if measured_t is None:
+            raise DataError(f"{path}: give --temperature (degC) for the profile, or --use-measured-temperature "
+                            "with a 'temperature_c' column in the CSV.")
+        temperature_c = float(np.median(measured_t))
+    has_v = "voltage_v" in cols
+    test = _make_csv_test(
+        cols["time_s"], cols["current_a"], cols["voltage_v"] if has_v else np.full_like(cols["time_s"], _PLACEHOLDER_V),
+        temperature_c=temperature_c, initial_soc=initial_soc, capacity_ah=capacity_ah,
+        coulombic_efficiency=coulombic_efficiency, role="validate", measured_temperature_c=measured_t,
+        source=str(path),
+    )
+    return test, has_v
+
+
+def write_simulation_csv(
+    path: str | os.PathLike, test: Test, sim, *, measured: bool, measured_temperature: bool = False
+) -> None:
+    """Write a simulation of ``test`` as CSV, atomically (what ``lpvjax simulate -o`` writes).
+
+    Columns: ``time_s`` (s), ``current_a`` (A), ``voltage_v`` (simulated, V), ``overvoltage_v``
+    (V), ``soc`` (fraction); with ``measured`` also ``measured_voltage_v`` and ``error_v``
+    (simulated minus measured, V); with ``measured_temperature`` also ``temperature_c`` (degC).
+    Values are written with 10 significant digits; the folder is created if needed.
+
+    Args:
+        path: the output CSV file.
+        test: the simulated test.
+        sim: its :class:`~lpvjax.simulate.Simulation` (:func:`lpvjax.simulate.simulate`).
+        measured: whether ``test.voltage_v`` is a measurement (add the comparison columns).
+        measured_temperature: whether the simulation followed the measured temperature.
+    """
+    path = Path(path)
+    v = np.asarray(sim.voltage_v)
+    cols = {"time_s": test.time_s, "current_a": test.current_a, "voltage_v": v,
+            "overvoltage_v": np.asarray(sim.overvoltage_v), "soc": sim.soc}
+    if measured:
+        cols.update(measured_voltage_v=test.voltage_v, error_v=v - test.voltage_v)
+    if measured_temperature:
+        cols["temperature_c"] = sim.temperature_c
+    body = "\n".join(",".join(format(float(x), ".10g") for x in row) for row in zip(*cols.values()))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, ",".join(cols) + "\n" + body + "\n")
 
 
 def write_test_csv(test: Test, path: Path) -> None:

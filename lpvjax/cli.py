@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._io import atomic_write_text
+from .campaign import PROFILE_COLUMNS as PROFILE_COLUMNS
 from .errors import EXIT_BAD_INPUT as EXIT_BAD_INPUT
 from .errors import EXIT_FAILED as EXIT_FAILED
 from .errors import EXIT_INTERRUPTED as EXIT_INTERRUPTED
@@ -425,9 +425,6 @@ def cmd_plot(args) -> int:
 # --------------------------------------------------------------------------
 # simulate
 
-#: Columns of a current-profile CSV that ``lpvjax simulate`` reads (DATA_FORMAT.md).
-PROFILE_COLUMNS = ("time_s", "current_a")
-_PLACEHOLDER_V = 3.0  # stands in for the voltage of a profile without one (never written out)
 
 
 def _test_name(test) -> str:
@@ -450,8 +447,7 @@ def _pick_tests(campaign, name: str | None):
 
 def _read_profile(args):
     """A current-profile CSV as a :class:`~lpvjax.data.Test`, the OCV table, and whether it has measured voltage."""
-    from .campaign import load_campaign, read_csv_columns, read_ocv_csv
-    from .data import make_test
+    from .campaign import load_campaign, read_ocv_csv, read_profile_csv
     path = Path(args.source)
     if args.ocv is None:
         raise DataError(f"{path}: a profile CSV needs an OCV table: give --ocv ocv.csv (or a campaign folder).")
@@ -471,39 +467,16 @@ def _read_profile(args):
         ("--capacity (Ah; or --ocv CAMPAIGN to take the campaign's)", capacity)) if val is None]
     if missing:
         raise DataError(f"{path}: a profile CSV needs {' and '.join(missing)}.")
-    cols = read_csv_columns(path, PROFILE_COLUMNS, optional=("voltage_v", "temperature_c"))
-    measured_t = cols.get("temperature_c")
-    temperature = args.temperature
-    if temperature is None:
-        if not (args.use_measured_temperature and measured_t is not None):
-            raise DataError(f"{path}: give --temperature (degC) for the profile, or --use-measured-temperature "
-                              "with a 'temperature_c' column in the CSV.")
-        temperature = float(np.median(measured_t))
-    has_v = "voltage_v" in cols
-    test = make_test(
-        cols["time_s"], cols["current_a"], cols["voltage_v"] if has_v else np.full_like(cols["time_s"], _PLACEHOLDER_V),
-        temperature_c=temperature, initial_soc=args.initial_soc, capacity_ah=capacity,
-        coulombic_efficiency=1.0 if eta is None else eta, role="validate",
-        measured_temperature_c=measured_t, source=str(path), _csv_rows=True,
-    )
+    if args.temperature is None and not args.use_measured_temperature:
+        raise DataError(f"{path}: give --temperature (degC) for the profile, or --use-measured-temperature "
+                        "with a 'temperature_c' column in the CSV.")
+    test, has_v = read_profile_csv(path, temperature_c=args.temperature, initial_soc=args.initial_soc,
+                                   capacity_ah=capacity, coulombic_efficiency=1.0 if eta is None else eta)
     return test, ocv, has_v
 
 
-def _write_simulation(path: Path, test, sim, measured: bool, measured_temperature: bool) -> None:
-    v = np.asarray(sim.voltage_v)
-    cols = {"time_s": test.time_s, "current_a": test.current_a, "voltage_v": v,
-            "overvoltage_v": np.asarray(sim.overvoltage_v), "soc": sim.soc}
-    if measured:
-        cols.update(measured_voltage_v=test.voltage_v, error_v=v - test.voltage_v)
-    if measured_temperature:
-        cols["temperature_c"] = sim.temperature_c
-    body = "\n".join(",".join(format(float(x), ".10g") for x in row) for row in zip(*cols.values()))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, ",".join(cols) + "\n" + body + "\n")
-
-
 def cmd_simulate(args) -> int:
-    from .campaign import load_campaign
+    from .campaign import load_campaign, write_simulation_csv
     from .pipeline import campaign_ocv
     from .serialization import load_model
     from .simulate import simulate
@@ -557,7 +530,8 @@ def cmd_simulate(args) -> int:
                  f"{int(nonfinite[0])} on ({nonfinite.size} samples); nothing written for it. Check the model file.")
             return EXIT_FAILED
         if path is not None:
-            _write_simulation(path, test, sim, measured, args.use_measured_temperature)
+            write_simulation_csv(path, test, sim, measured=measured,
+                                 measured_temperature=args.use_measured_temperature)
             _say(f"wrote {path}")
         if measured:
             err = np.asarray(sim.voltage_v) - test.voltage_v

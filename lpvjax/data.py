@@ -177,7 +177,7 @@ def _check_gaps(test: Test, csv_rows: bool) -> None:
         f"voltage relaxation inside it is not seen.{charge} If the cell did something else during the gap, split "
         "the test there into two datasets.",
         DataWarning,
-        stacklevel=4,
+        stacklevel=5,
     )
 
 
@@ -190,7 +190,7 @@ def _check_time_units(test: Test, csv_rows: bool) -> None:
             f"({test.n_samples} samples); the column looks like hours (or minutes), not seconds. Multiply it by "
             "3600 (or 60) if so.",
             DataWarning,
-            stacklevel=4,
+            stacklevel=5,
         )
 
 
@@ -206,7 +206,7 @@ def _check_plausibility(test: Test, csv_rows: bool = False) -> None:
             f"{test.source}: peak |current| is {peak:.4g} A = {c_rate:.0f}C for a "
             f"{test.capacity_ah:g} Ah cell; the current may be in mA. Divide it by 1000 if so.",
             DataWarning,
-            stacklevel=3,
+            stacklevel=4,
         )
     # at a current step the ohmic drop makes dV have the opposite sign of dI
     di, dv = np.diff(i), np.diff(v)
@@ -222,7 +222,7 @@ def _check_plausibility(test: Test, csv_rows: bool = False) -> None:
                 "positive on discharge it should drop when the current rises. The current sign "
                 "convention looks reversed: negate current_a.",
                 DataWarning,
-                stacklevel=3,
+                stacklevel=4,
             )
 
 
@@ -239,8 +239,6 @@ def make_test(
     measured_temperature_c=None,
     source: str = "<array>",
     extra: tuple[tuple[str, str], ...] = (),
-    _csv_rows: bool = False,
-    _where: str | None = None,
 ) -> Test:
     """Build a validated :class:`Test` from arrays (notebook entry point).
 
@@ -253,9 +251,26 @@ def make_test(
     looks like mA or has the opposite sign convention, when time looks like
     hours, on gaps in time (see :func:`_check_gaps`: a gap is held by the
     sample before it), and on a coulombic efficiency in (1, 1.02] (accepted:
-    measurement error; above 1.02 it is an error).  ``_where`` (private)
-    names the scalars' origin, e.g. the manifest entry, in their messages.
+    measurement error; above 1.02 it is an error).
     """
+    return _build_test(time_s, current_a, voltage_v, temperature_c=temperature_c, initial_soc=initial_soc,
+                       capacity_ah=capacity_ah, coulombic_efficiency=coulombic_efficiency, role=role,
+                       measured_temperature_c=measured_temperature_c, source=source, extra=extra)
+
+
+def _make_csv_test(time_s, current_a, voltage_v, *, where: str | None = None, **scalars) -> Test:
+    """:func:`make_test` for columns read from the CSV file ``source``: messages name its 1-based
+    line numbers instead of sample indices, and ``where`` (e.g. the manifest entry) the scalars' origin."""
+    return _build_test(time_s, current_a, voltage_v, csv_rows=True, where=where, **scalars)
+
+
+def _build_test(
+    time_s, current_a, voltage_v, *, temperature_c, initial_soc, capacity_ah, coulombic_efficiency: float = 1.0,
+    role: Role = "fit", measured_temperature_c=None, source: str = "<array>",
+    extra: tuple[tuple[str, str], ...] = (), csv_rows: bool = False, where: str | None = None,
+) -> Test:
+    """The work of :func:`make_test` and :func:`_make_csv_test`."""
+    _csv_rows, _where = csv_rows, where
     t = np.asarray(time_s, dtype=np.float64)
     i = np.asarray(current_a, dtype=np.float64)
     v = np.asarray(voltage_v, dtype=np.float64)
@@ -283,7 +298,7 @@ def make_test(
             f"{where}: coulombic_efficiency = {float(coulombic_efficiency):g} is above 1 (more charge stored than "
             "put in); accepted as measurement error, but check it (it is usually 0.98..1).",
             DataWarning,
-            stacklevel=2,
+            stacklevel=3,
         )
     _validate_arrays(t, i, v, tm, source, _csv_rows)
     test = Test(
@@ -300,7 +315,7 @@ def make_test(
         extra=tuple(extra),
     )
     _check_plausibility(test, _csv_rows)
-    soc(test, _csv_rows=_csv_rows)  # raises if SoC leaves the allowed range
+    _soc(test, check=True, csv_rows=_csv_rows)  # raises if SoC leaves the allowed range
     return test
 
 
@@ -308,7 +323,7 @@ def make_test(
 # coulomb counting, over-voltage
 
 
-def soc(test: Test, *, check: bool = True, _csv_rows: bool = False) -> np.ndarray:
+def soc(test: Test, *, check: bool = True) -> np.ndarray:
     """State of charge by coulomb counting, shape (N,), fraction.
 
     ``z[0] = initial_soc`` and ``z[k+1] = z[k] - eta_k i_k (t_{k+1} - t_k) / (3600 Q)``
@@ -318,6 +333,11 @@ def soc(test: Test, *, check: bool = True, _csv_rows: bool = False) -> np.ndarra
     With ``check`` (default) a SoC outside ``[-0.02, 1.02]`` raises a
     :class:`~lpvjax.errors.DataError` naming the first offending sample.
     """
+    return _soc(test, check=check, csv_rows=False)
+
+
+def _soc(test: Test, *, check: bool, csv_rows: bool) -> np.ndarray:
+    """:func:`soc`; ``csv_rows`` names the offending sample by its line of the CSV file ``test.source``."""
     i = test.current_a
     eta = np.where(i < 0.0, test.coulombic_efficiency, 1.0)
     dq = eta[:-1] * i[:-1] * np.diff(test.time_s) / (3600.0 * test.capacity_ah)
@@ -327,7 +347,7 @@ def soc(test: Test, *, check: bool = True, _csv_rows: bool = False) -> np.ndarra
         bad = np.flatnonzero((z < lo) | (z > hi))
         if bad.size:
             k = int(bad[0])
-            where = _where(test.source, "current_a", k, csv_rows=_csv_rows)
+            where = _where(test.source, "current_a", k, csv_rows=csv_rows)
             c_rate = float(np.max(np.abs(i))) / test.capacity_ah
             hint = f" (peak current is {c_rate:.0f}C: it looks like mA)" if c_rate > 50 else ""
             med = float(np.median(np.diff(test.time_s)))
