@@ -33,6 +33,7 @@ from .errors import FitError as FitError
 from .errors import LpvjaxError as LpvjaxError
 from .isothermal import EquivalentCircuit as EquivalentCircuit
 from .isothermal import IsothermalModel as IsothermalModel
+from .isothermal import IdentifyOptions as IdentifyOptions
 from .isothermal import equivalent_circuit as equivalent_circuit
 from .isothermal import identify_isothermal as identify_isothermal
 from .iterative import identify_iterative as identify_iterative

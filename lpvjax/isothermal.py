@@ -15,6 +15,7 @@ reports the open-loop simulation error of every test.
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from collections.abc import Sequence
 
@@ -314,22 +315,44 @@ def _identify_raw(us, ys, order, max_order, block_rows, method, order_rule, stab
     return res, sf, tuple(str(w.message) for w in caught)
 
 
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class IdentifyOptions:
+    """Settings of the per-temperature identification, passed once to
+    :func:`identify_isothermal` and :func:`lpvjax.pipeline.fit_campaign`.
+
+    Attributes: see :func:`identify_isothermal` (``order``, ``max_order``, ``block_rows``,
+    ``method``, ``period_s``, ``order_rule``, ``check``, ``stabilise``, ``physical``,
+    ``max_tau_s``, ``trim_knee``).
+    """
+
+    order: int | None = None
+    max_order: int = 6
+    block_rows: int = DEFAULT_BLOCK_ROWS
+    method: str = "n4sid"
+    period_s: float | None = 1.0
+    order_rule: str = "noise-floor"
+    check: bool = True
+    stabilise: bool = False
+    physical: bool = True
+    max_tau_s: float | None = None
+    trim_knee: bool = True
+
+    def with_(self, **changes) -> IdentifyOptions:
+        """A copy with ``changes`` (field names of this class; anything else is a ``TypeError``)."""
+        return dataclasses.replace(self, **changes) if changes else self
+
+
+#: :func:`identify_isothermal`'s defaults (a single temperature may search higher orders).
+ISOTHERMAL_DEFAULTS = IdentifyOptions(max_order=10)
+
+
 def identify_isothermal(
     tests: Sequence[Test],
     ocv: OCVTable,
     soc_knots: ArrayLike,
     *,
-    order: int | None = None,
-    max_order: int = 10,
-    block_rows: int = DEFAULT_BLOCK_ROWS,
-    method: str = "n4sid",
-    period_s: float | None = 1.0,
-    order_rule: str = "noise-floor",
-    check: bool = True,
-    stabilise: bool = False,
-    physical: bool = True,
-    max_tau_s: float | None = None,
-    trim_knee: bool = True,
+    options: IdentifyOptions | None = None,
+    **keywords,
 ) -> IsothermalResult:
     """Identify the isothermal LPV model of ``tests`` (all at one soak temperature).
 
@@ -337,6 +360,8 @@ def identify_isothermal(
         tests: fit tests at one temperature (identified together).
         ocv: the OCV table used to form the over-voltage.
         soc_knots: spline knots (SoC fractions, strictly inside the range covered).
+        options: the settings below as one :class:`IdentifyOptions` (default: its
+            defaults, with ``max_order=10``); ``keywords`` override single fields.
         order: model order; ``None`` chooses it from the singular values up to
             ``max_order`` with ``order_rule`` (default ``"noise-floor"``: the
             values standing clear of the flat noise floor; ``"gap"``: the largest
@@ -366,6 +391,10 @@ def identify_isothermal(
     The model's eigenvalues within 1e-3 of 1 (time constants above ~1000
     samples) trigger a warning that suggests a longer period.
     """
+    opt = (options if options is not None else ISOTHERMAL_DEFAULTS).with_(**keywords)
+    order, max_order, block_rows, method = opt.order, opt.max_order, opt.block_rows, opt.method
+    period_s, order_rule, check, stabilise = opt.period_s, opt.order_rule, opt.check, opt.stabilise
+    physical, max_tau_s, trim_knee = opt.physical, opt.max_tau_s, opt.trim_knee
     tests = list(tests)
     if not tests:
         raise LpvjaxError("identify_isothermal: no tests given; pass the fit tests of one temperature.")

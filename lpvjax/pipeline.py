@@ -19,7 +19,7 @@ from .campaign import Campaign
 from .coverage import KNOT_MARGIN, REST_C_RATE, Coverage, excited_range, expand_knots, identifiable_knots, tie_uncovered
 from .data import Test
 from .errors import DataError, FitError, LpvjaxError
-from .isothermal import DEFAULT_BLOCK_ROWS, IsothermalResult, identify_isothermal
+from .isothermal import IdentifyOptions, IsothermalResult, identify_isothermal
 from .model import LPVModel, check_temperatures, from_isothermal
 from .ocv import OCVTable
 from .scheduling import validate_knots
@@ -88,18 +88,10 @@ class CampaignFit(eqx.Module):
 def fit_campaign(
     campaign: Campaign,
     *,
-    order: int | None = None,
-    max_order: int = 6,
     soc_knots: Sequence[float] | None = None,
-    block_rows: int = DEFAULT_BLOCK_ROWS,
-    method: str = "n4sid",
-    period_s: float | None = 1.0,
-    order_rule: str = "noise-floor",
+    options: IdentifyOptions | None = None,
     progress: Callable[[str], None] | None = None,
-    stabilise: bool = False,
-    physical: bool = True,
-    max_tau_s: float | None = None,
-    trim_knee: bool = True,
+    **keywords,
 ) -> CampaignFit:
     """Identify every temperature of ``campaign`` and interpolate into one LPV model.
 
@@ -119,7 +111,15 @@ def fit_campaign(
     model stable, with positive resistances at every SoC node).  ``trim_knee`` cuts each
     fit test's end-of-discharge knee (:mod:`lpvjax.trim`) before the knots are placed;
     the trims are in ``CampaignFit.knees``.
+
+    The identification settings (``order``, ``max_order`` (default 6), ``block_rows``,
+    ``method``, ``period_s``, ``order_rule``, ``stabilise``, ``physical``, ``max_tau_s``,
+    ``trim_knee``) come as one :class:`~lpvjax.isothermal.IdentifyOptions` or as keywords
+    that override its fields.
     """
+    opt = (options if options is not None else IdentifyOptions()).with_(**keywords)
+    order, trim_knee = opt.order, opt.trim_knee
+    per_temp = opt.with_(trim_knee=False)  # the knees are cut here, once
     ocv = campaign_ocv(campaign)
     fit_tests = campaign.select(role="fit")
     if not fit_tests:
@@ -146,11 +146,7 @@ def fit_campaign(
     results: dict[float, IsothermalResult] = {}
     for temp in temps:
         say(f"identifying {temp:g} degC ...")
-        results[temp] = identify_isothermal(
-            select(temp), ocv, used[temp], order=order,
-            max_order=max_order, block_rows=block_rows, method=method, period_s=period_s, order_rule=order_rule,
-            stabilise=stabilise, physical=physical, max_tau_s=max_tau_s, trim_knee=False,
-        )
+        results[temp] = identify_isothermal(select(temp), ocv, used[temp], options=per_temp)
     votes = tuple((temp, results[temp].model.order) for temp in temps)
 
     def identify_all(o: int) -> dict[float, IsothermalResult]:
@@ -160,11 +156,7 @@ def fit_campaign(
                 out[temp] = results[temp]
                 continue
             say(f"identifying {temp:g} degC with the common order {o} ...")
-            out[temp] = identify_isothermal(
-                select(temp), ocv, used[temp], order=o,
-                max_order=max_order, block_rows=block_rows, method=method, period_s=period_s,
-                stabilise=stabilise, physical=physical, max_tau_s=max_tau_s, trim_knee=False,
-            )
+            out[temp] = identify_isothermal(select(temp), ocv, used[temp], options=per_temp.with_(order=o))
         return out
 
     if order is None:

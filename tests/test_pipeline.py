@@ -61,3 +61,17 @@ def test_fit_campaign_common_order_and_validation():
     no_fit = eqx.tree_at(lambda x: x.tests, c, c.select(role="validate"))
     with pytest.raises(LpvjaxError, match="no dataset with role 'fit'"):
         fit_campaign(no_fit)
+
+
+def test_identify_options_equal_keywords():
+    from lpvjax.isothermal import IdentifyOptions
+
+    c = make_campaign(temperatures=(15.0, 35.0), seed=5)
+    by_kw = fit_campaign(c, order=2, block_rows=20)
+    by_opt = fit_campaign(c, options=IdentifyOptions(order=2, block_rows=20))
+    assert np.array_equal(np.asarray(by_kw.model.r0_coef), np.asarray(by_opt.model.r0_coef))
+    # a keyword overrides a field of the options; a misspelt one is refused
+    over = fit_campaign(c, options=IdentifyOptions(order=1, block_rows=20), order=2)
+    assert over.order == 2
+    with pytest.raises(TypeError, match="blockrows"):
+        fit_campaign(c, blockrows=20)
