@@ -12,6 +12,7 @@ re-exports what it uses from here.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -84,7 +85,8 @@ def effective_samples(res: Sequence[np.ndarray]) -> float:
 # candidates
 
 
-class Candidate(eqx.Module):
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Candidate:
     """One candidate effect's score.
 
     Attributes:
@@ -110,8 +112,8 @@ class Candidate(eqx.Module):
             rest.
     """
 
-    name: str = eqx.field(static=True)
-    summary: str = eqx.field(static=True)
+    name: str
+    summary: str
     score: float
     significant: bool
     bic_gain: float
@@ -120,9 +122,9 @@ class Candidate(eqx.Module):
     fit_rms_after_mv: float
     held_rms_before_mv: float
     held_rms_after_mv: float
-    parameters: dict = eqx.field(static=True)
+    parameters: dict
     effect: Effect | None
-    skipped: str | None = eqx.field(static=True, default=None)
+    skipped: str | None = None
     model: object = None
     refit_score: float = float("nan")
     refit_bic_gain: float = float("nan")
@@ -291,8 +293,10 @@ def score_candidate(
         if strict:
             raise DiagnoseError(f"cannot score {name!r} on these tests: {reason}")
         nan = float("nan")
-        return Candidate(name, cls.summary, 0.0, False, nan, probe.n_parameters, nan, nan, nan, nan, {}, None,
-                         reason)
+        return Candidate(name=name, summary=cls.summary, score=0.0, significant=False, bic_gain=nan,
+                         n_parameters=probe.n_parameters, fit_rms_before_mv=nan, fit_rms_after_mv=nan,
+                         held_rms_before_mv=nan, held_rms_after_mv=nan, parameters={}, effect=None,
+                         skipped=reason)
     linear = _Linearisation(model, fit, ocv) if linear is None else linear
     base_fit = residuals_v(model, fit, ocv) if base_fit is None else base_fit
     base_held = residuals_v(model, held, ocv) if base_held is None else base_held
@@ -307,8 +311,10 @@ def score_candidate(
             trials.append((sse, fraction, cand, res))
     if not trials:
         nan = float("nan")
-        return Candidate(name, cls.summary, -np.inf, False, nan, probe.n_parameters, _rms_mv(base_fit), nan,
-                         _rms_mv(base_held), nan, {}, None, "its fit diverged (non-finite simulation)")
+        return Candidate(name=name, summary=cls.summary, score=-np.inf, significant=False, bic_gain=nan,
+                         n_parameters=probe.n_parameters, fit_rms_before_mv=_rms_mv(base_fit),
+                         fit_rms_after_mv=nan, held_rms_before_mv=_rms_mv(base_held), held_rms_after_mv=nan,
+                         parameters={}, effect=None, skipped="its fit diverged (non-finite simulation)")
     sse1, _, ext, after_fit = min(trials, key=lambda x: x[0])
     after_held = residuals_v(ext, held, ocv)
     sse0 = _sse(base_fit)
@@ -321,5 +327,7 @@ def score_candidate(
     score = score if np.isfinite(score) else -np.inf
     significant = bool(bic > bic_margin and score >= min_improvement)
     added = ext.effects[-1]
-    return Candidate(name, cls.summary, float(score), significant, float(bic), int(k), fit0, fit1, held0, held1,
-                     added.physical(), added, model=ext)
+    return Candidate(name=name, summary=cls.summary, score=float(score), significant=significant,
+                     bic_gain=float(bic), n_parameters=int(k), fit_rms_before_mv=fit0, fit_rms_after_mv=fit1,
+                     held_rms_before_mv=held0, held_rms_after_mv=held1,
+                     parameters=added.physical(), effect=added, model=ext)

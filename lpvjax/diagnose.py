@@ -41,7 +41,6 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 
-import equinox as eqx
 import numpy as np
 
 from ._scoring import Candidate as Candidate
@@ -80,7 +79,8 @@ DEFAULT_CANDIDATES: tuple[str, ...] = tuple(EFFECTS)
 # diagnosis
 
 
-class Diagnosis(eqx.Module):
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Diagnosis:
     """What :func:`diagnose` found.
 
     Attributes:
@@ -93,13 +93,13 @@ class Diagnosis(eqx.Module):
         repairs: the full joint refits of the contenders (:class:`Repair`), best first.
     """
 
-    best: str = eqx.field(static=True)
+    best: str
     candidates: tuple[Candidate, ...]
     localisation: object
     fit_rms_mv: float
     held_rms_mv: float
-    fit_sources: tuple[str, ...] = eqx.field(static=True)
-    held_sources: tuple[str, ...] = eqx.field(static=True)
+    fit_sources: tuple[str, ...]
+    held_sources: tuple[str, ...]
     repairs: tuple = ()
 
     def repair_of(self, name: str):
@@ -222,8 +222,9 @@ def diagnose(
     scored.sort(key=lambda c: (c.skipped is not None, -c.score))
     if confirm <= 0:  # no confirmation: the linearised criteria decide
         best = next((c.name for c in scored if c.significant), "none")
-        return Diagnosis(best, tuple(scored), loc, _rms_mv(base_fit), _rms_mv(base_held),
-                         tuple(t.source for t in fit), tuple(t.source for t in held))
+        return Diagnosis(best=best, candidates=tuple(scored), localisation=loc, fit_rms_mv=_rms_mv(base_fit),
+                         held_rms_mv=_rms_mv(base_held),
+                         fit_sources=tuple(t.source for t in fit), held_sources=tuple(t.source for t in held))
     promising = [c for c in scored if c.score > 0 and c.bic_gain > bic_margin]
     contenders = [c for c in promising if c.score >= confirm_ratio * promising[0].score][:confirm]
     n_eff, sse0 = effective_samples(base_fit), _sse(base_fit)
@@ -250,15 +251,18 @@ def diagnose(
     confirmed = sorted((c for c in scored if c.significant), key=lambda c: -c.refit_score)
     best = confirmed[0].name if confirmed else "none"
     repairs.sort(key=lambda r: r.rms_after_mv)
-    return Diagnosis(best, tuple(scored), loc, _rms_mv(base_fit), _rms_mv(base_held),
-                     tuple(t.source for t in fit), tuple(t.source for t in held), tuple(repairs))
+    return Diagnosis(best=best, candidates=tuple(scored), localisation=loc, fit_rms_mv=_rms_mv(base_fit),
+                     held_rms_mv=_rms_mv(base_held),
+                     fit_sources=tuple(t.source for t in fit), held_sources=tuple(t.source for t in held),
+                     repairs=tuple(repairs))
 
 
 # --------------------------------------------------------------------------
 # repair
 
 
-class Repair(eqx.Module):
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Repair:
     """What :func:`repair` did.
 
     Attributes:
@@ -275,19 +279,19 @@ class Repair(eqx.Module):
     """
 
     model: object
-    effect: str = eqx.field(static=True)
-    parameters: dict = eqx.field(static=True)
-    status: Status = eqx.field(static=True)
-    message: str = eqx.field(static=True)
+    effect: str
+    parameters: dict
+    status: Status
+    message: str
     fit_rms_before_mv: float
     fit_rms_after_mv: float
     held_rms_before_mv: float
     held_rms_after_mv: float
-    per_test: tuple = eqx.field(static=True)
+    per_test: tuple
     residual_before_v: tuple
     residual_after_v: tuple
     time_s: tuple
-    sources: tuple[str, ...] = eqx.field(static=True)
+    sources: tuple[str, ...]
 
     @property
     def rms_before_mv(self) -> float:
@@ -400,16 +404,20 @@ def repair(
     nf = len(fit)
     per_test = tuple((t.source, t.role, _rms_mv([b]), _rms_mv([a])) for t, b, a in zip(fit + held, before, after))
     added = next(e for e in repaired.effects if e.name == start.name)
-    return Repair(repaired, start.name, added.physical(), r.status, r.message, _rms_mv(before[:nf]), _rms_mv(after[:nf]),
-                  _rms_mv(before[nf:]), _rms_mv(after[nf:]), per_test, tuple(before), tuple(after),
-                  tuple(t.time_s for t in fit + held), tuple(t.source for t in fit + held))
+    return Repair(model=repaired, effect=start.name, parameters=added.physical(), status=r.status,
+                  message=r.message, fit_rms_before_mv=_rms_mv(before[:nf]),
+                  fit_rms_after_mv=_rms_mv(after[:nf]), held_rms_before_mv=_rms_mv(before[nf:]),
+                  held_rms_after_mv=_rms_mv(after[nf:]), per_test=per_test, residual_before_v=tuple(before),
+                  residual_after_v=tuple(after),
+                  time_s=tuple(t.time_s for t in fit + held), sources=tuple(t.source for t in fit + held))
 
 
 # --------------------------------------------------------------------------
 # the loop
 
 
-class Workflow(eqx.Module):
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Workflow:
     """What :func:`find_effects` found, round by round.
 
     Attributes:
@@ -423,7 +431,7 @@ class Workflow(eqx.Module):
     model: object
     diagnoses: tuple[Diagnosis, ...]
     repairs: tuple[Repair, ...]
-    stopped: str = eqx.field(static=True)
+    stopped: str
 
     @property
     def effects(self) -> list[dict]:
@@ -500,5 +508,5 @@ def find_effects(
             break
         repairs.append(r)
         model = r.model
-    return Workflow(model, tuple(diagnoses), tuple(repairs), stopped)
+    return Workflow(model=model, diagnoses=tuple(diagnoses), repairs=tuple(repairs), stopped=stopped)
 
