@@ -19,22 +19,28 @@ branch).  Timed cold (compile included) and again warm (same call, already compi
 campaign's OCV table at 25 degC (``pybamm.Interpolant``, linear, on the same 201-point SoC grid),
 the campaign's capacity, the test's initial SoC, the campaign's coulombic efficiency on charge
 (one edit of the model's SoC equation, so that both tools coulomb-count alike; ``--pybamm-soc``
-leaves PyBaMM's efficiency-free count, 0.24 % SoC apart by the end of the fit test), zero initial RC voltages, wide voltage cut-offs
-(so that no event stops a simulation), PyBOP's solver tolerances (IDAKLU, rtol = atol = 1e-6) with
-the step capped at the 1 s sampling period (``dt_max``; see the caveat below) and the measured
-current as the protocol (PyBaMM's ECM is
-discharge-positive, as lpvjax is: ``V = OCV - I R0 - sum V_k``; the start RMS printed below is
-the check).  Fitted: ``R0 [Ohm], R1 [Ohm], R2 [Ohm], C1 [F], C2 [F]``, constant over SoC and
+leaves PyBaMM's efficiency-free count, 0.24 % SoC apart by the end of the fit test), zero initial
+RC voltages, wide voltage cut-offs (so that no event stops a simulation), PyBOP's solver
+tolerances (IDAKLU, rtol = atol = 1e-6) with the step capped at the 1 s sampling period
+(``dt_max``; see the caveat below) and the measured current as the protocol (PyBaMM's ECM is
+discharge-positive, as lpvjax is: ``V = OCV - I R0 - sum V_k``; the sign check printed below
+simulates the negated current too).  Fitted: ``R0 [Ohm], R1 [Ohm], R2 [Ohm], C1 [F], C2 [F]``, constant over SoC and
 direction, as in PyBOP's ECM example (``examples/scripts/battery_parameterisation/simple_ecm.py``
 of github.com/pybop-team/PyBOP: ``pybop.Parameter(pybop.Gaussian(mean, std, truncated_at=...))``,
 ``pybop.pybamm.Simulator(model, parameter_values, protocol=dataset)``,
 ``pybop.SumSquaredError(dataset)``, ``pybop.Problem``, ``pybop.CMAES`` with
 ``PintsOptions(max_iterations=100)``).  The start is lpvjax's subspace model (not its refined one)
 at SoC 0.5, mean of the two directions, ``C_k = tau_k / R_k``: priors ``Gaussian(x0, 0.5 x0)``
-truncated to ``[x0/10, 10 x0]`` (the example's prior has std = mean/2; its own start values, R0
-1 mOhm, R1 0.2 mOhm, are for a different cell and would bound R1 below this cell's ~3 mOhm).
-``scipy`` is ``pybop.SciPyMinimize`` (L-BFGS-B, PyBOP's default SciPy method, gradients from
-PyBaMM's sensitivities) from the same start.  The CMA-ES seed is ``np.random.seed(--seed)``.
+truncated to ``[x0/10, 10 x0]``, ``initial_value=x0`` (the example's prior has std = mean/2; its
+own start values, R0 1 mOhm, R1 0.2 mOhm, are for a different cell and would bound R1 below this
+cell's ~3 mOhm).  CMA-ES starts at the prior's mean (the truncation shifts it +4 %), SciPy at
+``initial_value``.  One departure from the example: every parameter is searched through
+``pybop.LogTransformation``.  Without it (``--no-log``) PINTS' CMA-ES takes the smallest of the
+per-parameter step sizes (~1e-3, an R's) for all, so C1 and C2 (~1e4 F) never move: measured, it
+stopped after 30 iterations (241 evaluations, 120 s) with both C's at their start values.
+``scipy`` is ``pybop.SciPyMinimize`` with ``method="L-BFGS-B"`` (what SciPy picks for PyBOP's
+default ``method=None`` on a bounded problem; gradients from PyBaMM's forward sensitivities) from
+the same start.  The CMA-ES seed is ``np.random.seed(--seed)``.
 Timed cold (simulator and problem built inside the timer); ``--peer-warm`` adds a second run of
 the same optimiser on the already-built problem, same seed (PyBOP compiles nothing, so it takes
 about the cold time).
