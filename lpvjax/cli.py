@@ -717,7 +717,7 @@ def cmd_demo(args) -> int:
     save_model(fit.model, out / "model_subspace.json", {"kind": "subspace"})
 
     t0 = time.perf_counter()
-    refined, _, _ = _refine_step(fit.model, campaign, args.max_steps)
+    refined, _, _, _ = _refine_step(fit.model, campaign, args.max_steps)
     stages.append(("joint refinement over all temperatures", time.perf_counter() - t0))
     save_model(refined, out / "model_refined.json", {"kind": "refined"})
 

@@ -218,3 +218,14 @@ def test_validate_time_split(small_campaign, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["validate", "--time-split", "1.2", str(small_campaign)])
     assert e.value.code == 2 and "in [0.05, 0.95]" in capsys.readouterr().err
+
+
+def test_demo_end_to_end(tmp_path, capsys):
+    """The README's main command, shortened (2 LM steps, no twin diagnosis): every stage runs."""
+    out = tmp_path / "demo"
+    assert main(["demo", "-o", str(out), "--order", "2", "--max-steps", "2", "--no-diagnosis"]) == 0
+    printed = capsys.readouterr().out
+    assert "Table 1 layout" in printed and "total (wall clock)" in printed
+    for name in ("model_subspace.json", "model_refined.json"):
+        assert json.loads((out / name).read_text())["metadata"]["kind"] in ("subspace", "refined")
+    assert len(list((out / "figures").glob("*.png"))) == 7
