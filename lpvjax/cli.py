@@ -368,6 +368,11 @@ def cmd_validate(args) -> int:
     from .pipeline import validate_campaign
     from .serialization import json_safe, load_model
 
+    if args.refine_steps and args.time_split is None:
+        from .errors import DataError
+
+        raise DataError("lpvjax validate: --refine-steps applies only with --time-split (the parts a model is "
+                        "refined on); drop it or add --time-split F.")
     if args.time_split is not None or args.leave_one_temperature_out:
         return _cmd_holdout(args)
     if args.campaign is None:

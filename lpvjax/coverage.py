@@ -146,27 +146,15 @@ class Coverage:
 
 def _node_values(model: IsothermalModel) -> tuple[np.ndarray, np.ndarray]:
     """Resistances at the nodes (knots and SoC 1): R0 (2, s+1) and R_k (n, 2, s+1), ohm."""
-    knots = np.asarray(model.knots, np.float64)
-    s1 = knots.size + 1
-    M = node_matrix(knots)
-    lam = np.real(np.diag(model.A))
-    r0 = np.stack([-model.D[0, d * s1 : (d + 1) * s1] @ M.T for d in range(2)])
-    rk = np.stack([(model.B[:, d * s1 : (d + 1) * s1] / (1.0 - lam)[:, None]) @ M.T for d in range(2)], axis=1)
-    return r0, rk
+    M = node_matrix(np.asarray(model.knots, np.float64))
+    r0, rk = model.resistance_coefficients()
+    return r0 @ M.T, rk @ M.T
 
 
 def _with_node_values(model: IsothermalModel, r0: np.ndarray, rk: np.ndarray) -> IsothermalModel:
     """``model`` with its B, D set from node resistances (inverse of :func:`_node_values`)."""
-    knots = np.asarray(model.knots, np.float64)
-    s1 = knots.size + 1
-    Minv = np.linalg.inv(node_matrix(knots))
-    lam = np.real(np.diag(model.A))
-    B, D = np.array(model.B, np.float64), np.array(model.D, np.float64)
-    for d in range(2):
-        D[0, d * s1 : (d + 1) * s1] = -(Minv @ r0[d])
-        B[:, d * s1 : (d + 1) * s1] = (rk[:, d, :] @ Minv.T) * (1.0 - lam)[:, None]
-    return IsothermalModel(model.temperature_c, model.dt_s, knots, model.A, B, model.C, D, model.form,
-                           model.singular_values, model.notes, model.soc_range)
+    Minv = np.linalg.inv(node_matrix(np.asarray(model.knots, np.float64)))
+    return model.with_resistance_coefficients(r0 @ Minv.T, rk @ Minv.T)
 
 
 def tie_uncovered(models: Sequence[IsothermalModel], used: Sequence[np.ndarray]) -> tuple[list[IsothermalModel], list[tuple[float | None, tuple[float, ...]]]]:

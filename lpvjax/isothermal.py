@@ -82,6 +82,28 @@ class IsothermalModel(eqx.Module):
         k = DIRECTIONS.index(direction)
         return mat[:, k * s1 : (k + 1) * s1]
 
+    def resistance_coefficients(self) -> tuple[np.ndarray, np.ndarray]:
+        """Spline coefficients of the RC reading (diagonal form): ``R0`` (2, s+1) and ``R_k`` (n, 2, s+1), ohm.
+
+        ``R0 = -D`` and ``R_k = b_k / (1 - lambda_k)`` per direction (0 charge, 1 discharge).
+        """
+        s1 = len(self.knots) + 1
+        lam = np.real(np.diag(self.A))
+        r0 = np.stack([-self.D[0, d * s1 : (d + 1) * s1] for d in range(2)])
+        rk = np.stack([self.B[:, d * s1 : (d + 1) * s1] / (1.0 - lam)[:, None] for d in range(2)], axis=1)
+        return r0, rk
+
+    def with_resistance_coefficients(self, r0: np.ndarray, rk: np.ndarray) -> IsothermalModel:
+        """This model with B, D set from RC-reading coefficients (inverse of :meth:`resistance_coefficients`)."""
+        s1 = len(self.knots) + 1
+        lam = np.real(np.diag(self.A))
+        B, D = np.array(self.B, np.float64), np.array(self.D, np.float64)
+        for d in range(2):
+            D[0, d * s1 : (d + 1) * s1] = -np.asarray(r0[d])
+            B[:, d * s1 : (d + 1) * s1] = np.asarray(rk[:, d, :]) * (1.0 - lam)[:, None]
+        return IsothermalModel(self.temperature_c, self.dt_s, self.knots, self.A, B, self.C, D, self.form,
+                               self.singular_values, self.notes, self.soc_range)
+
     def input_gain(self, z: ArrayLike, direction: str) -> np.ndarray:
         """``b(z, dir)``: gain from current (A) to each state, shape (..., n)."""
         return np.asarray(spline_design(z, self.knots)) @ self._coeffs(self.B, direction).T
@@ -277,7 +299,7 @@ def _identify_physical(proj, data, knots, period, *, order, max_order, block_row
     A = np.diag(lam_b)
     C = -np.ones((1, n))
     sf = StandardForm(A=A, B=fit.B, C=C, D=fit.D, eigenvalues=lam_b, form="diagonal", transform=np.eye(n))
-    kept = _rms_mv((A, fit.B, C, fit.D), data)
+    kept = _rms_mv((A, fit.B, C, fit.D), data) if rejected else 0.0  # only the notes need it
     for o, why, bought in rejected:
         gain = f"; unconstrained it would fit to {bought:.3g} mV RMS" if bought is not None else ""
         notes.append(f"order {o} rejected: {why}{gain} (order {n} kept: {kept:.3g} mV)")

@@ -235,11 +235,8 @@ def from_isothermal(
     r0_coef = np.empty((len(models), 2, s1))
     for a, m in enumerate(models):
         ec = equivalent_circuit(m, np.array([0.5]))  # raises if there is no RC reading
-        lam = np.diag(m.A)
         log_tau[a] = np.log(ec.tau_s)
-        for d in range(2):
-            r_coef[a, :, d, :] = m.B[:, d * s1 : (d + 1) * s1] / (1.0 - lam)[:, None]
-            r0_coef[a, d, :] = -m.D[0, d * s1 : (d + 1) * s1]
+        r0_coef[a], r_coef[a] = m.resistance_coefficients()
     if interpolation == "arrhenius" and len(models) > 1:
         M = node_matrix(knots)
         for name, coef in (("R0", r0_coef), ("R_k", r_coef)):

@@ -53,11 +53,15 @@ def default_knots(tests: Sequence[Test], margin: float = KNOT_MARGIN) -> np.ndar
     by_temp: dict[float, list[Test]] = {}
     for t in tests:
         by_temp.setdefault(t.temperature_c, []).append(t)
-    sets = [identifiable_knots(np.asarray(DEFAULT_KNOTS), excited_range(ts), margin) for ts in by_temp.values()]
+    return _union_knots({temp: excited_range(ts) for temp, ts in by_temp.items()}, margin)
+
+
+def _union_knots(covered: dict[float, tuple[float, float]], margin: float = KNOT_MARGIN) -> np.ndarray:
+    """:data:`DEFAULT_KNOTS` that some temperature's SoC range ``covered[temp]`` identifies."""
+    sets = [identifiable_knots(np.asarray(DEFAULT_KNOTS), rng, margin) for rng in covered.values()]
     knots = np.unique(np.concatenate(sets)) if sets else np.empty(0)
     if knots.size == 0:
-        ranges = ", ".join(f"{temp:g} degC: {lo:.3f}-{hi:.3f}" for temp, (lo, hi) in
-                           ((temp, excited_range(ts)) for temp, ts in by_temp.items()))
+        ranges = ", ".join(f"{temp:g} degC: {lo:.3f}-{hi:.3f}" for temp, (lo, hi) in covered.items())
         raise LpvjaxError(
             f"the fit tests cover too little SoC for any default knot (SoC range exercised in both "
             f"directions: {ranges}); pass soc_knots explicitly."
@@ -132,7 +136,6 @@ def fit_campaign(
         fit_tests = tuple(trim(t, k) for t, k in zip(fit_tests, found))
         for k in knees:
             say(k.describe())
-    knots = validate_knots(soc_knots) if soc_knots is not None else default_knots(fit_tests)
 
     def select(temp: float) -> tuple[Test, ...]:
         return tuple(t for t in fit_tests if abs(t.temperature_c - temp) < 1e-9)
@@ -140,6 +143,7 @@ def fit_campaign(
     temps = sorted({t.temperature_c for t in fit_tests})
     # each temperature is identified on the knots its data excite (cold tests stop early)
     covered = {temp: excited_range(select(temp)) for temp in temps}
+    knots = validate_knots(soc_knots) if soc_knots is not None else _union_knots(covered)
     used = {temp: identifiable_knots(knots, covered[temp]) for temp in temps}
     if soc_knots is not None:
         _check_some_temperature_identifies(knots, used, covered)

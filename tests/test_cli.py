@@ -218,6 +218,8 @@ def test_validate_time_split(small_campaign, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["validate", "--time-split", "1.2", str(small_campaign)])
     assert e.value.code == 2 and "in [0.05, 0.95]" in capsys.readouterr().err
+    assert main(["validate", "--leave-one-temperature-out", "--refine-steps", "5", str(small_campaign)]) == 2
+    assert "--refine-steps applies only with --time-split" in capsys.readouterr().err
 
 
 def test_demo_end_to_end(tmp_path, capsys):
