@@ -234,11 +234,6 @@ class IsothermalResult(eqx.Module):
     subspace: subspace.SubspaceResult
 
 
-def simulate_prepared(model: IsothermalModel, prep: Prepared, x0=None) -> np.ndarray:
-    """Simulated over-voltage (V) of ``model`` on prepared data ``prep``."""
-    return lti_outputs(model.A, model.B, model.C, model.D, [prep.mu], None if x0 is None else [x0])[0][:, 0]
-
-
 #: Condition-number limit of the persistence-of-excitation check (see :func:`lpvjax.scheduling.check_excitation`).
 EXCITATION_CONDITION = 1e10
 #: The fastest time constant allowed, in sampling periods.
