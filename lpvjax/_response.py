@@ -44,6 +44,9 @@ __all__ = [
     "RefineParams",
     "batch_response",
     "batch_response_jit",
+    "penalty_residuals",
+    "sample_scale",
+    "test_response",
     "full_params",
     "local_parameters",
     "make_batch",
@@ -268,16 +271,38 @@ def signals(batch: Batch) -> Signals:
                    b.coulombic_efficiency, b.t_index, b.t_weight, b.dlogr0_dt, b.dlogrb_dt)
 
 
+def test_response(theta, sig: Signals, effects: tuple[Effect, ...], ocv: OCVTable | None) -> Float[Array, " N"]:
+    """Predicted over-voltage (V) of one test from its local parameters ``theta`` (see
+    :func:`local_parameters`) and the model's effects (none: the plain LPV response)."""
+    if not effects:
+        return isothermal_response(theta, sig.dt, sig.current, sig.h)
+    return response(theta, sig, effects, ocv)
+
+
 def batch_response(params: RefineParams, batch: Batch, ocv: OCVTable) -> Float[Array, "n_e N"]:
     """Predicted over-voltage (V) of every test of ``batch`` (base model and effects)."""
     theta = local_parameters(params, batch)
-    if not params.effects:
-        return jax.vmap(isothermal_response)(theta, batch.dt, batch.current, batch.h)
-    return jax.vmap(response, in_axes=(0, 0, None, None))(theta, signals(batch), tuple(params.effects), ocv)
+    return jax.vmap(test_response, in_axes=(0, 0, None, None))(theta, signals(batch), tuple(params.effects), ocv)
 
 
 #: :func:`batch_response` compiled once, for every caller (simulation of extended models, diagnosis).
 batch_response_jit = eqx.filter_jit(batch_response)
+
+
+def sample_scale(batch: Batch) -> Float[Array, "n_e N"]:
+    """Factor turning each sample's error (V) into its residual: ``sqrt(weight) / (1 mV sqrt(n))``
+    on the samples of tests with a positive weight (``n`` of them in all), 0 on padding."""
+    n_total = jnp.sum(batch.mask * (batch.weight[:, None] > 0))
+    return jnp.sqrt(batch.weight)[:, None] * batch.mask / (V_SCALE * jnp.sqrt(n_total))
+
+
+def penalty_residuals(params: RefineParams, smooth_soc: Array, smooth_temperature: Array) -> Array:
+    """The smoothness penalties: second differences of the log parameters over the SoC nodes
+    (weight ``smooth_soc``) and over the temperature knots (weight ``smooth_temperature``)."""
+    ws, wt = jnp.sqrt(smooth_soc), jnp.sqrt(smooth_temperature)
+    parts = [ws * _second_diff(params.log_r, 3), ws * _second_diff(params.log_r0, 2)]
+    parts += [wt * _second_diff(p, 0) for p in (params.log_tau, params.log_r, params.log_r0)]
+    return jnp.concatenate(parts)
 
 
 def residuals(
@@ -291,13 +316,8 @@ def residuals(
 
     ``ocv`` is needed only by effects that evaluate it (SoC drift)."""
     y_sim = batch_response(params, batch, ocv)
-    n_total = jnp.sum(batch.mask * (batch.weight[:, None] > 0))
-    scale = jnp.sqrt(batch.weight)[:, None] * batch.mask / (V_SCALE * jnp.sqrt(n_total))
-    parts = [((y_sim - batch.y) * scale).ravel()]
-    ws, wt = jnp.sqrt(smooth_soc), jnp.sqrt(smooth_temperature)
-    parts += [ws * _second_diff(params.log_r, 3), ws * _second_diff(params.log_r0, 2)]
-    parts += [wt * _second_diff(p, 0) for p in (params.log_tau, params.log_r, params.log_r0)]
-    return jnp.concatenate(parts)
+    samples = ((y_sim - batch.y) * sample_scale(batch)).ravel()
+    return jnp.concatenate([samples, penalty_residuals(params, smooth_soc, smooth_temperature)])
 
 
 class Problem(eqx.Module):

@@ -36,12 +36,12 @@ from collections.abc import Callable, Sequence
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
 import optimistix as optx
 from jaxtyping import Array
 
 from ._lapack_threads import single_thread_lapack
+from ._normal import NormalLevenbergMarquardt
 from ._status import Status as Status
 from ._response import X0_SCALE, full_params, problem_residuals
 from ._response import Batch as Batch
@@ -245,8 +245,7 @@ def refine(
                                  smooth_temperature=opt.smooth_temperature,
                                  fit_initial_state=opt.fit_initial_state, fit_base=opt.fit_base)
     report = _print_progress if opt.progress is True else (opt.progress if callable(opt.progress) else None)
-    solver = optx.LevenbergMarquardt(rtol=opt.rtol, atol=opt.atol, linear_solver=lx.Normal(lx.Cholesky()),
-                                     verbose=_Progress(report) if report else False)
+    solver = NormalLevenbergMarquardt(prob, rtol=opt.rtol, atol=opt.atol, verbose=_Progress(report) if report else False)
     t0 = time.perf_counter()
     cost0, rms0 = (float(x) if x.ndim == 0 else np.asarray(x) for x in _cost_and_rms(params0, prob))
     try:

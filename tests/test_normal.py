@@ -1,0 +1,81 @@
+"""The per-test normal equations against the dense Jacobian, and the solver built on them
+against optimistix's own Levenberg-Marquardt."""
+
+import equinox as eqx
+import jax
+import lineax as lx
+import numpy as np
+import optimistix as optx
+import pytest
+from jax.flatten_util import ravel_pytree
+
+from lpvjax._effect_names import EFFECT_NAMES
+from lpvjax._normal import NormalLevenbergMarquardt, normal_equations
+from lpvjax._response import make_batch, make_problem, problem_residuals, to_params
+from lpvjax.effects import ExtendedModel, effect_class
+from lpvjax.model import LPVModel
+from test_refine import OCV, _perturbed, _tests, _truth
+
+
+@eqx.filter_jit
+def _dense(free, prob):
+    """The oracle: cost, J^T r and J^T J from the dense forward-mode Jacobian."""
+    flat, unravel = ravel_pytree(free)
+    res = lambda v: problem_residuals(unravel(v), prob)
+    r, jac = res(flat), jax.jacfwd(res)(flat)
+    return 0.5 * r @ r, jac.T @ r, jac.T @ jac
+
+
+def _check(free, prob):
+    cost, grad, hess = (np.asarray(x) for x in eqx.filter_jit(normal_equations)(free, prob))
+    c0, g0, h0 = (np.asarray(x) for x in _dense(free, prob))
+    assert hess.shape == h0.shape and np.abs(h0).max() > 0
+    np.testing.assert_allclose(cost, c0, rtol=1e-12)
+    np.testing.assert_allclose(grad, g0, rtol=1e-9, atol=1e-10 * np.abs(g0).max())
+    np.testing.assert_allclose(hess, h0, rtol=1e-9, atol=1e-10 * np.abs(h0).max())
+
+
+@pytest.mark.parametrize("interpolation", ["arrhenius", "linear"])
+def test_plain_model_matches_dense_jacobian(interpolation):
+    t = _truth()
+    truth = LPVModel(t.temperatures_c, t.knots, t.log_tau, t.r_coef, t.r0_coef, interpolation)
+    tests = _tests(truth, [0.0, 12.0, 30.0], n=600)  # 12 degC lies between the knots
+    start = _perturbed(truth)
+    batch = make_batch(tests, OCV, [1.0, 0.5, 2.0], False, start)
+    free, prob = make_problem(to_params(start, len(tests)), batch, OCV, smooth_soc=0.1,
+                              smooth_temperature=0.1, fit_initial_state=True)
+    free = eqx.tree_at(lambda p: p.x0, free, free.x0 + 0.3)
+    _check(free, prob)
+
+
+def test_every_effect_matches_dense_jacobian():
+    truth = _truth()
+    tests = _tests(truth, [0.0, 30.0], n=600)
+    start = _perturbed(truth)
+    effects = tuple(effect_class(name).starts(start)[0] for name in EFFECT_NAMES)
+    model = ExtendedModel(start, effects)
+    batch = make_batch(tests, OCV, None, False, model)
+    params = to_params(model, len(tests))
+    free, prob = make_problem(params, batch, OCV, fit_initial_state=True)
+    _check(free, prob)
+    # effects only, one of them frozen: the frozen parameters are no unknowns
+    free, prob = make_problem(params, batch, OCV, fit_base=False,
+                              free_effects=[k % 2 == 0 for k in range(len(effects))])
+    _check(free, prob)
+
+
+def test_same_iterates_as_optimistix_levenberg_marquardt():
+    truth = _truth()
+    tests = _tests(truth, [0.0, 30.0], n=1500)
+    start = _perturbed(truth)
+    free, prob = make_problem(to_params(start, 2), make_batch(tests, OCV, None, False, start), OCV)
+    dense = optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8, linear_solver=lx.Normal(lx.Cholesky()))
+    ours = NormalLevenbergMarquardt(prob, rtol=1e-8, atol=1e-8)
+    out = []
+    for solver in (dense, ours):
+        sol = optx.least_squares(problem_residuals, solver, free, args=prob, max_steps=6, throw=False)
+        out.append((ravel_pytree(sol.value)[0], int(sol.stats["num_steps"])))
+    (a, na), (b, nb) = out
+    assert na == nb == 6
+    assert float(np.abs(np.asarray(a - ravel_pytree(free)[0])).max()) > 1e-2  # it moved
+    np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-7, atol=1e-9)
