@@ -156,16 +156,26 @@ class Batch(eqx.Module):
     sources: tuple[str, ...] = eqx.field(static=True)
 
 
-def _dlogr_dt(model: LPVModel, temperature_c: float) -> tuple[float, float]:
-    """``-d ln R / dT`` (1/K) of ``model``'s R0 and of its summed branch resistances, at SoC 0.5
-    on discharge (0 where a resistance is not positive)."""
-    vals = []
-    for temp in (temperature_c - 0.5, temperature_c + 0.5):
-        r0, rk, _ = model.resistances(jnp.asarray(0.5), jnp.asarray(temp), 1, extrapolate=True)
-        vals.append((float(r0), float(jnp.sum(rk))))
-    (a0, ab), (b0, bb) = vals
-    slope = lambda lo, hi: float(-(np.log(hi) - np.log(lo))) if min(lo, hi) > 0 else 0.0
-    return slope(a0, b0), slope(ab, bb)
+@eqx.filter_jit
+def _model_fields(model: LPVModel, m_inv: Array, z: Array, current: Array, temperature_c: Array):
+    """The batch fields that depend on the model, in one compiled program: the node basis
+    ``h`` of every sample, each test's place on the temperature grid, and ``-d ln R / dT``
+    (1/K) of R0 and of the summed branch resistances at each test's temperature (SoC 0.5 on
+    discharge, a central difference over +-0.5 K; 0 where a resistance is not positive).
+    ``m_inv`` is the inverse of the model's :func:`~lpvjax.scheduling.node_matrix`."""
+    h = jax.vmap(node_basis, in_axes=(0, 0, None, None))(z, current, m_inv, model.knots)
+    if model.temperatures_c.shape[0] == 1:
+        t_index, t_weight = jnp.zeros(temperature_c.shape, int), jnp.zeros(temperature_c.shape)
+    else:
+        t_index, t_weight = temperature_weights(model.temperatures_c, temperature_c, model.interpolation)
+    temps = jnp.stack([temperature_c - 0.5, temperature_c + 0.5])
+    r0, rk, _ = model.resistances(jnp.full(temps.shape, 0.5), temps, 1, extrapolate=True)
+
+    def slope(r):
+        ok = jnp.min(r, axis=0) > 0
+        return jnp.where(ok, -(jnp.log(jnp.where(ok, r[1], 1.0)) - jnp.log(jnp.where(ok, r[0], 1.0))), 0.0)
+
+    return h, t_index, t_weight, slope(r0), slope(jnp.sum(rk, axis=-1))
 
 
 def make_batch(
@@ -203,16 +213,10 @@ def make_batch(
     w = np.ones(len(tests)) if weights is None else np.asarray(weights, float)
     if np.any(~np.isfinite(w)) or np.any(w < 0):
         raise LpvjaxError(f"weights {w.tolist()} must be finite and non-negative.")
-    knots = np.asarray(model.knots)
-    m_inv = jnp.asarray(np.linalg.inv(node_matrix(knots)))  # host-side, once
-    h = jax.vmap(node_basis, in_axes=(0, 0, None, None))(
-        jnp.asarray(rows["z"]), jnp.asarray(rows["current"]), m_inv, jnp.asarray(knots))
-    temps = np.array([t.temperature_c for t in tests])
-    slopes = {temp: _dlogr_dt(model, temp) for temp in set(temps.tolist())}
-    if np.asarray(model.temperatures_c).size == 1:
-        t_index, t_weight = np.zeros(len(tests), int), np.zeros(len(tests))
-    else:
-        t_index, t_weight = temperature_weights(model.temperatures_c, jnp.asarray(temps), model.interpolation)
+    temps = np.array([t.temperature_c for t in tests], np.float64)
+    m_inv = jnp.asarray(np.linalg.inv(node_matrix(np.asarray(model.knots))))  # host-side, once
+    h, t_index, t_weight, dlogr0_dt, dlogrb_dt = _model_fields(
+        model, m_inv, jnp.asarray(rows["z"]), jnp.asarray(rows["current"]), jnp.asarray(temps))
     return Batch(
         dt=jnp.asarray(rows["dt"]),
         current=jnp.asarray(rows["current"]),
@@ -220,16 +224,16 @@ def make_batch(
         mask=jnp.asarray(rows["mask"]),
         weight=jnp.asarray(w),
         h=h,
-        t_index=jnp.asarray(t_index),
-        t_weight=jnp.asarray(t_weight),
+        t_index=t_index,
+        t_weight=t_weight,
         z=jnp.asarray(rows["z"]),
         elapsed=jnp.asarray(rows["elapsed"]),
-        temperature_c=jnp.asarray(temps, jnp.float64),
+        temperature_c=jnp.asarray(temps),
         initial_soc=jnp.asarray([float(t.initial_soc) for t in tests]),
         capacity_ah=jnp.asarray([float(t.capacity_ah) for t in tests]),
         coulombic_efficiency=jnp.asarray([float(t.coulombic_efficiency) for t in tests]),
-        dlogr0_dt=jnp.asarray([slopes[temp][0] for temp in temps.tolist()]),
-        dlogrb_dt=jnp.asarray([slopes[temp][1] for temp in temps.tolist()]),
+        dlogr0_dt=dlogr0_dt,
+        dlogrb_dt=dlogrb_dt,
         log_interpolation=model.interpolation == "arrhenius",
         n_samples=np.array([t.n_samples for t in tests]),
         sources=tuple(t.source for t in tests),
