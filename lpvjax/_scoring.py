@@ -59,6 +59,15 @@ def residuals_v(model, tests: Sequence[Test], ocv: OCVTable) -> list[np.ndarray]
     return [meas[e, : t.n_samples] - y[e, : t.n_samples] for e, t in enumerate(tests)]
 
 
+def residuals_split(model, fit: Sequence[Test], held: Sequence[Test], ocv: OCVTable):
+    """``(fit residuals, held-out residuals)`` (V) from one simulation of ``fit + held``.
+
+    The workflow simulates fit and held-out tests together, so that every model it scores
+    compiles one program (one batch shape), not one per set of tests."""
+    res = residuals_v(model, list(fit) + list(held), ocv)
+    return res[: len(fit)], res[len(fit):]
+
+
 def _rms_mv(res: Sequence[np.ndarray]) -> float:
     if not res:
         return float("nan")
@@ -178,13 +187,11 @@ class _Linearisation:
         x, unravel = ravel_pytree(free)
         with single_thread_lapack():
             u = self.u if project else jnp.zeros_like(self.u)  # same shapes: no new compile
-            x, cost = _small_lm(lambda v: _projected_normal(v, unravel, prob, u), np.asarray(x), max_steps)
-        sol = unravel(jnp.asarray(x))
-        fitted = eqx.combine(sol, prob.frozen)
+            x, cost, (uw,) = _small_lm(lambda v: _projected_normal(v, unravel, prob, u), np.asarray(x), max_steps)
+        fitted = eqx.combine(unravel(jnp.asarray(x)), prob.frozen)
         if not project:
             return fitted.effects[-1], jnp.zeros(self.flat.shape), cost
-        w = problem_residuals(sol, prob)
-        step = -(self.vt.T @ ((self.u.T @ w) / self.sv))
+        step = -(self.vt.T @ (jnp.asarray(uw) / self.sv))
         return fitted.effects[-1], step, cost
 
     def model_with(self, effect: Effect, step, fraction: float):
@@ -207,26 +214,27 @@ def _project(w, u):
 
 @eqx.filter_jit
 def _projected_normal(flat, unravel, prob, u):
-    """``(cost, J^T J, J^T r)`` of the projected residual ``r`` at the effect parameters ``flat``."""
+    """``(cost, J^T J, J^T r, U^T w)`` of the projected residual ``r = P w`` at the effect
+    parameters ``flat`` (``w`` the unprojected residual: ``U^T w`` gives the resistance step)."""
 
-    def res(v):
-        return _project(problem_residuals(unravel(v), prob), u)
-
-    r = res(flat)
-    jac = jax.jacfwd(res)(flat)
-    return r @ r, jac.T @ jac, jac.T @ r
+    w = problem_residuals(unravel(flat), prob)
+    r = _project(w, u)
+    jac = jax.jacfwd(lambda v: _project(problem_residuals(unravel(v), prob), u))(flat)
+    return r @ r, jac.T @ jac, jac.T @ r, u.T @ w
 
 
-def _small_lm(normal, x: np.ndarray, max_steps: int, rtol: float = 1e-6) -> tuple[np.ndarray, float]:
-    """Levenberg-Marquardt on the host for a few parameters, over a jitted ``normal(x)``.
+def _small_lm(normal, x: np.ndarray, max_steps: int, rtol: float = 1e-6) -> tuple[np.ndarray, float, tuple]:
+    """Levenberg-Marquardt on the host for a few parameters, over a jitted ``normal(x)``
+    that returns ``(cost, J^T J, J^T r, *extra)``.
 
     Scoring a candidate effect fits at most a dozen parameters; a host loop around one
     jitted value-and-Jacobian compiles in about a fifth of the time of an
     ``optimistix.least_squares`` solve of the same problem (measured: 2 s against 10 s for
     hysteresis), and every candidate needs its own compile.  Refits of whole models use
-    optimistix (:func:`lpvjax.refine`).  Returns ``(x, cost)``; never worse than the start.
+    optimistix (:func:`lpvjax.refine`).  Returns ``(x, cost, extra at x)``; never worse than
+    the start.
     """
-    cost, a, g = (np.asarray(t) for t in normal(x))
+    cost, a, g, *extra = (np.asarray(t) for t in normal(x))
     mu = 1e-3
     for _ in range(max_steps):
         scale = np.where(np.diag(a) > 0, np.diag(a), 1.0)
@@ -235,10 +243,10 @@ def _small_lm(normal, x: np.ndarray, max_steps: int, rtol: float = 1e-6) -> tupl
         except np.linalg.LinAlgError:
             mu *= 10.0
             continue
-        c1, a1, g1 = (np.asarray(t) for t in normal(x + step))
+        c1, a1, g1, *extra1 = (np.asarray(t) for t in normal(x + step))
         if np.isfinite(c1) and c1 < cost:
             done = (cost - c1) <= rtol * cost
-            x, cost, a, g = x + step, c1, a1, g1
+            x, cost, a, g, extra = x + step, c1, a1, g1, extra1
             mu = max(mu / 3.0, 1e-12)
             if done:
                 break
@@ -246,7 +254,7 @@ def _small_lm(normal, x: np.ndarray, max_steps: int, rtol: float = 1e-6) -> tupl
             mu *= 4.0
             if mu > 1e10:
                 break
-    return x, float(cost)
+    return x, float(cost), tuple(extra)
 
 
 def _check_enough(fit: list[Test], k: int, name: str) -> None:
@@ -298,25 +306,24 @@ def score_candidate(
                          held_rms_before_mv=nan, held_rms_after_mv=nan, parameters={}, effect=None,
                          skipped=reason)
     linear = _Linearisation(model, fit, ocv) if linear is None else linear
-    base_fit = residuals_v(model, fit, ocv) if base_fit is None else base_fit
-    base_held = residuals_v(model, held, ocv) if base_held is None else base_held
+    if base_fit is None or base_held is None:
+        base_fit, base_held = residuals_split(model, fit, held, ocv)
     starts = cls.starts(base)
     fitted, step, _ = min((linear.fit_effect(st, max_steps) for st in starts), key=lambda r: r[2])
     alone, _, _ = min((linear.fit_effect(st, max_steps, project=False) for st in starts), key=lambda r: r[2])
     trials = []
     for effect, fraction in ((fitted, 1.0), (fitted, 0.5), (alone, 0.0)):  # with the base step, or alone
         cand = linear.model_with(effect, step, fraction)
-        res = residuals_v(cand, fit, ocv)
+        res, res_held = residuals_split(cand, fit, held, ocv)
         if np.isfinite(sse := _sse(res)):
-            trials.append((sse, fraction, cand, res))
+            trials.append((sse, fraction, cand, res, res_held))
     if not trials:
         nan = float("nan")
         return Candidate(name=name, summary=cls.summary, score=-np.inf, significant=False, bic_gain=nan,
                          n_parameters=probe.n_parameters, fit_rms_before_mv=_rms_mv(base_fit),
                          fit_rms_after_mv=nan, held_rms_before_mv=_rms_mv(base_held), held_rms_after_mv=nan,
                          parameters={}, effect=None, skipped="its fit diverged (non-finite simulation)")
-    sse1, _, ext, after_fit = min(trials, key=lambda x: x[0])
-    after_held = residuals_v(ext, held, ocv)
+    sse1, _, ext, after_fit, after_held = min(trials, key=lambda x: x[0])
     sse0 = _sse(base_fit)
     n_eff = effective_samples(base_fit)
     k = fitted.n_parameters

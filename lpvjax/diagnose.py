@@ -46,6 +46,7 @@ import numpy as np
 from ._scoring import Candidate as Candidate
 from ._scoring import _Linearisation, _rms_mv, _sse
 from ._scoring import effective_samples as effective_samples
+from ._scoring import residuals_split
 from ._scoring import residuals_v as residuals_v
 from ._scoring import score_candidate as score_candidate
 from ._scoring import split_tests as split_tests
@@ -211,7 +212,7 @@ def diagnose(
         candidates = [n for n in DEFAULT_CANDIDATES if n not in [e.name for e in effects]]
     for n in candidates:
         effect_class(n)  # unknown names fail before any work
-    base_fit, base_held = residuals_v(model, fit, ocv), residuals_v(model, held, ocv)
+    base_fit, base_held = residuals_split(model, fit, held, ocv)
     from .localise import localise
 
     loc = localise(_records(fit + held, base_fit + base_held))
@@ -241,7 +242,8 @@ def diagnose(
         # ablation: the refitted model without the new effect; if it does as well, the gain came from
         # refitting the rest (more steps), not from the effect
         without = ExtendedModel(r.model.base, tuple(e for e in r.model.effects if e.name != c.name))
-        ablated = _rms_mv(residuals_v(without, held if held else fit, ocv))
+        ablated_fit, ablated_held = residuals_split(without, fit, held, ocv)
+        ablated = _rms_mv(ablated_held if held else ablated_fit)
         own = 1.0 - r.rms_after_mv / ablated
         k = [x.name for x in scored].index(c.name)
         scored[k] = dataclasses.replace(scored[k], refit_score=float(gain), refit_bic_gain=float(bic),
