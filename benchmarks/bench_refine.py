@@ -143,13 +143,14 @@ def scipy_peer(args) -> None:
     sp = least_squares(lambda v: np.asarray(fun(v)), np.asarray(flat0), jac=lambda v: np.asarray(jac(v)),
                        method="trf", x_scale="jac", max_nfev=args.max_steps)
     t_sp = time.perf_counter() - t0
-    print("== optimistix LM vs scipy.optimize.least_squares (trf), same residuals and Jacobian, one run")
+    print("== lpvjax refine (optimistix Levenberg-Marquardt, per-test normal equations) vs "
+          "scipy.optimize.least_squares (trf, dense jitted Jacobian), same residuals, one run")
     table([
-        ["optimistix LevenbergMarquardt", f"{res.seconds:.1f}", str(res.n_steps), f"{res.cost_after:.6f}", res.message],
+        ["lpvjax refine (optimistix LM)", f"{res.seconds:.1f}", str(res.n_steps), f"{res.cost_after:.6f}", res.message],
         ["scipy least_squares trf", f"{t_sp:.1f}", f"{sp.nfev} fev / {sp.njev} jev", f"{float(np.sum(sp.fun ** 2)):.6f}",
          sp.message[:50]],
     ], ["solver", "time/s (compile incl.)", "steps", "final cost", "status"])
-    print(f"time ratio scipy / optimistix: {t_sp / res.seconds:.2f}\n")
+    print(f"time ratio scipy / lpvjax: {t_sp / res.seconds:.2f}\n")
 
 
 def speed(args) -> None:

@@ -152,6 +152,10 @@ class NormalDampedNewton(optx.AbstractDescent):
         return jax.tree.map(jnp.negative, unravel(sol.value)), optx.RESULTS.promote(sol.result)
 
 
+def _quiet(**kw) -> None:
+    """The silent ``verbose`` hook (one function, so that the compiled solve is reused)."""
+
+
 class NormalLevenbergMarquardt(optx.AbstractGaussNewton):
     """Levenberg-Marquardt for :func:`lpvjax._response.problem_residuals` whose damped Newton step
     comes from the per-test normal equations (:class:`NormalDampedNewton`).
@@ -175,4 +179,4 @@ class NormalLevenbergMarquardt(optx.AbstractGaussNewton):
         self.norm = optx.max_norm
         self.descent = NormalDampedNewton(prob)
         self.search = optx.ClassicalTrustRegion()
-        self.verbose = verbose if callable(verbose) else (lambda **kw: None)
+        self.verbose = verbose if callable(verbose) else _quiet

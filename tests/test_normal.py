@@ -79,3 +79,16 @@ def test_same_iterates_as_optimistix_levenberg_marquardt():
     assert na == nb == 6
     assert float(np.abs(np.asarray(a - ravel_pytree(free)[0])).max()) > 1e-2  # it moved
     np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-7, atol=1e-9)
+
+
+def test_second_refine_of_same_shapes_compiles_nothing():
+    """A second ``refine`` on tests of the same shapes (other data, another start) reuses every
+    compiled program: the solver's static parts hash the same from call to call."""
+    from lpvjax.refine import refine
+    from test_subspace import CompileCounter
+
+    truth = _truth()
+    refine(_perturbed(truth), _tests(truth, [0.0, 30.0], n=800, seed=1), OCV, max_steps=3)
+    with CompileCounter() as cc:
+        refine(_perturbed(truth, 1.1, 0.9), _tests(truth, [0.0, 30.0], n=800, seed=2), OCV, max_steps=3)
+    assert cc.names == [], f"recompiled: {cc.names}"
