@@ -19,6 +19,11 @@ Parameters, chosen so that the model stays physical by construction:
   effects (hysteresis, a slow branch, ...), in their own scaled units, fitted
   jointly with the base model (or alone, ``fit_base=False``).
 
+Each Levenberg-Marquardt step solves the damped normal equations assembled
+test by test from the analytic sensitivities (:mod:`lpvjax._normal`), so a
+step costs a few scans and one Cholesky factorisation of a matrix of the
+size of the parameter vector, never a dense Jacobian over all samples.
+
 The cost is ``mean over samples of (error / 1 mV)^2`` (so it reads as a
 squared RMS in mV) plus optional smoothness penalties on the second
 differences of the log parameters across SoC nodes and across temperature
