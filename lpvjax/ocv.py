@@ -198,7 +198,8 @@ def _evaluate_padded(table: OCVTable, z, temperature_c, extrapolate: bool, deriv
         return jnp.zeros(shape)
     total = -(-n // _PAD) * _PAD
     zf, tf = (np.concatenate([a.ravel(), np.full(total - n, a.ravel()[0])]) for a in (z, temp))
-    return _evaluate(table, zf, tf, extrapolate, derivative)[:n].reshape(shape)
+    # cut the padding on the host: an eager slice of a device array compiles once per length
+    return jnp.asarray(np.asarray(_evaluate(table, zf, tf, extrapolate, derivative))[:n].reshape(shape))
 
 
 @eqx.filter_jit

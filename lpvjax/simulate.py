@@ -139,7 +139,10 @@ def simulate(
         model, jnp.asarray(dt), jnp.asarray(cur), jnp.asarray(zz), jnp.asarray(tt) if use_measured_temperature
         else jnp.asarray(float(test.temperature_c)), x0, extrapolate=extrapolate,
     )
-    y, xs = y[:n], xs[:n]
+    if isinstance(y, jax.core.Tracer):  # differentiated through: slice in the trace
+        y, xs = y[:n], xs[:n]
+    else:  # cut on the host: an eager slice of a device array compiles once per length
+        y, xs = (jnp.asarray(np.asarray(a)[:n]) for a in (y, xs))
     v = ocv(z, temp, extrapolate=extrapolate) + y
     check_voltage(v, test)
     return Simulation(test.time_s, v, y, xs, z, temp)
