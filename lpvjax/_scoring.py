@@ -208,19 +208,23 @@ def _jacobian(flat, unravel, prob):
     return jax.jacfwd(lambda v: problem_residuals(unravel(v), prob))(flat)
 
 
-def _project(w, u):
-    return w - u @ (u.T @ w)
-
-
 @eqx.filter_jit
 def _projected_normal(flat, unravel, prob, u):
-    """``(cost, J^T J, J^T r, U^T w)`` of the projected residual ``r = P w`` at the effect
-    parameters ``flat`` (``w`` the unprojected residual: ``U^T w`` gives the resistance step)."""
+    """``(cost, J^T J, J^T r, U^T w)`` of the projected residual ``r = P w = w - U U^T w`` at the
+    effect parameters ``flat`` (``w`` the unprojected residual: ``U^T w`` gives the resistance
+    step).
 
-    w = problem_residuals(unravel(flat), prob)
-    r = _project(w, u)
-    jac = jax.jacfwd(lambda v: _project(problem_residuals(unravel(v), prob), u))(flat)
-    return r @ r, jac.T @ jac, jac.T @ r, u.T @ w
+    ``P`` is an orthogonal projector, so ``r.r = w.w - |U^T w|^2``, ``J^T J = G^T G - (U^T G)^T
+    (U^T G)`` and ``J^T r = G^T w - (U^T G)^T U^T w`` with ``G`` the unprojected Jacobian: one
+    pass over ``U`` (samples x rank, hundreds of MB on a multi-temperature campaign) instead of
+    one per tangent."""
+
+    w, push = jax.linearize(lambda v: problem_residuals(unravel(v), prob), flat)
+    jac = jax.vmap(push, out_axes=1)(jnp.eye(flat.shape[0], dtype=flat.dtype))
+    proj = u.T @ jnp.concatenate([w[:, None], jac], axis=1)
+    uw, uj = proj[:, 0], proj[:, 1:]
+    cost = jnp.maximum(w @ w - uw @ uw, 0.0)
+    return cost, jac.T @ jac - uj.T @ uj, jac.T @ w - uj.T @ uw, uw
 
 
 def _small_lm(normal, x: np.ndarray, max_steps: int, rtol: float = 1e-6) -> tuple[np.ndarray, float, tuple]:
