@@ -47,7 +47,6 @@ from jaxtyping import Array
 
 from ._lapack_threads import single_thread_lapack
 from ._normal import NormalLevenbergMarquardt
-from ._status import Status as Status
 from ._response import X0_SCALE, full_params, problem_residuals
 from ._response import Batch as Batch
 from ._response import Problem as Problem
@@ -61,6 +60,7 @@ from ._response import residuals as residuals
 from ._response import signals as signals
 from ._response import to_model as to_model
 from ._response import to_params as to_params
+from ._status import Status as Status
 from .data import Test
 from .effects import ExtendedModel, split_model
 from .errors import DataError

@@ -8,13 +8,13 @@ import numpy as np
 import optimistix as optx
 import pytest
 from jax.flatten_util import ravel_pytree
+from test_refine import OCV, _perturbed, _tests, _truth
 
 from lpvjax._effect_names import EFFECT_NAMES
 from lpvjax._normal import NormalLevenbergMarquardt, normal_equations
 from lpvjax._response import make_batch, make_problem, problem_residuals, to_params
 from lpvjax.effects import ExtendedModel, effect_class
 from lpvjax.model import LPVModel
-from test_refine import OCV, _perturbed, _tests, _truth
 
 
 @eqx.filter_jit
@@ -84,8 +84,9 @@ def test_same_iterates_as_optimistix_levenberg_marquardt():
 def test_second_refine_of_same_shapes_compiles_nothing():
     """A second ``refine`` on tests of the same shapes (other data, another start) reuses every
     compiled program: the solver's static parts hash the same from call to call."""
-    from lpvjax.refine import refine
     from test_subspace import CompileCounter
+
+    from lpvjax.refine import refine
 
     truth = _truth()
     refine(_perturbed(truth), _tests(truth, [0.0, 30.0], n=800, seed=1), OCV, max_steps=3)

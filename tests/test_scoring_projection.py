@@ -2,14 +2,13 @@
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
+from test_refine import OCV, _perturbed, _tests, _truth
 
 from lpvjax._response import make_problem, problem_residuals
 from lpvjax._scoring import _Linearisation, _projected_normal
 from lpvjax.effects import effect_class
-from test_refine import OCV, _perturbed, _tests, _truth
 
 
 def test_projected_normal_equals_the_explicit_projection():
