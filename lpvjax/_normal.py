@@ -163,7 +163,8 @@ class NormalLevenbergMarquardt(optx.AbstractGaussNewton):
     Args:
         prob: the problem (also to be passed as the solve's ``args``).
         rtol, atol: optimistix's Cauchy termination tolerances.
-        verbose: as for :class:`optimistix.LevenbergMarquardt` (a ``**kwargs`` callable or a bool).
+        verbose: a ``**kwargs`` callable, called every step as optimistix's ``verbose`` hooks
+            are (see :class:`optimistix.LevenbergMarquardt`), or ``False`` for none.
     """
 
     rtol: float
@@ -173,7 +174,9 @@ class NormalLevenbergMarquardt(optx.AbstractGaussNewton):
     search: optx.ClassicalTrustRegion
     verbose: Callable[..., None]
 
-    def __init__(self, prob: Problem, rtol: float, atol: float, verbose: bool | Callable[..., None] = False):
+    def __init__(self, prob: Problem, rtol: float, atol: float, verbose: Callable[..., None] | bool = False):
+        if not (callable(verbose) or verbose is False):
+            raise TypeError("verbose must be a **kwargs callable or False.")
         self.rtol = rtol
         self.atol = atol
         self.norm = optx.max_norm
