@@ -6,7 +6,8 @@ from collections.abc import Sequence
 
 
 def print_table(head: Sequence[str], rows: Sequence[Sequence[str]], *, markdown: bool = False) -> None:
-    """Print ``rows`` of already formatted cells under ``head``: right-aligned text or a markdown table."""
+    """Print ``rows`` of already formatted cells under ``head``: right-aligned text (a dashed rule
+    under the head) or a markdown table."""
     if markdown:
         print("| " + " | ".join(head) + " |")
         print("|" + "---:|" * len(head))
@@ -14,6 +15,5 @@ def print_table(head: Sequence[str], rows: Sequence[Sequence[str]], *, markdown:
             print("| " + " | ".join(cells) + " |")
         return
     w = [max(len(h), *(len(x[k]) for x in rows)) for k, h in enumerate(head)]
-    print("  ".join(h.rjust(w[k]) for k, h in enumerate(head)))
-    for cells in rows:
+    for cells in [head, ["-" * n for n in w], *rows]:
         print("  ".join(x.rjust(w[k]) for k, x in enumerate(cells)))

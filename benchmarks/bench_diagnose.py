@@ -21,6 +21,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+from _table import print_table
 
 import lpvjax
 from lpvjax import synthetic as S
@@ -73,7 +74,7 @@ def synthetic(args) -> None:
         rows.append([label, names, rms, params, f"{t1 - t0:.0f} + {t2 - t1:.0f}"])
         print(f"  {label}: {names} ({rms} mV) [{wf.stopped}]", flush=True)
     head = ["hidden effect", "named (in order)", "held-out RMS / mV", "fitted parameters", "time / s (plain + workflow)"]
-    _table(rows, head, args.markdown)
+    print_table(head, rows, markdown=args.markdown)
 
 
 def plett(args) -> None:
@@ -103,8 +104,8 @@ def plett(args) -> None:
         rows.append([f"{temp:g}", names, rms, "; ".join(_fmt(e["parameters"]) for e in wf.effects),
                      f"{time.perf_counter() - t0:.0f}"])
         print(f"  {temp:g} degC: {names} ({rms} mV) [{wf.stopped}]", flush=True)
-    _table(rows, ["T / degC", "named (in order)", "RMS 5-95 % SoC / mV", "fitted parameters", "time / s"],
-           args.markdown)
+    print_table(["T / degC", "named (in order)", "RMS 5-95 % SoC / mV", "fitted parameters", "time / s"], rows,
+                markdown=args.markdown)
 
 
 def _trim(test, soc_min: float):
@@ -114,18 +115,6 @@ def _trim(test, soc_min: float):
     return lpvjax.make_test(test.time_s[:n], test.current_a[:n], test.voltage_v[:n], temperature_c=test.temperature_c,
                             initial_soc=test.initial_soc, capacity_ah=test.capacity_ah,
                             coulombic_efficiency=test.coulombic_efficiency, role=test.role, source=test.source)
-
-
-def _table(rows, head, markdown: bool) -> None:
-    if markdown:
-        print("| " + " | ".join(head) + " |")
-        print("|" + "---|" * len(head))
-        for r in rows:
-            print("| " + " | ".join(r) + " |")
-        return
-    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
-    for r in [head, ["-" * w for w in widths], *rows]:
-        print("  ".join(x.ljust(w) for x, w in zip(r, widths)))
 
 
 def main() -> None:

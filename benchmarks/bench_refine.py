@@ -31,6 +31,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+from _table import print_table
 
 import lpvjax  # noqa: F401  (float64)
 from lpvjax.isothermal import equivalent_circuit
@@ -45,10 +46,8 @@ PLETT_ESC = {-25: 88.4, -15: 27.1, -5: 23.0, 5: 15.5, 15: 18.3, 25: 22.1, 35: 18
 
 
 def table(rows, header):
-    rows = [[str(x) for x in r] for r in rows]
-    widths = [max(len(r[c]) for r in [header, *rows]) for c in range(len(header))]
-    for r in [header, ["-" * w for w in widths], *rows]:
-        print("  ".join(x.rjust(w) for x, w in zip(r, widths)))
+    """:func:`_table.print_table` of ``rows`` under ``header``, then a blank line."""
+    print_table(header, [[str(x) for x in r] for r in rows])
     print()
 
 

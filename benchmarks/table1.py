@@ -25,6 +25,8 @@ import time
 import warnings
 from pathlib import Path
 
+from _table import print_table
+
 import lpvjax  # noqa: F401  (float64)
 from lpvjax.campaign import load_campaign
 from lpvjax.pipeline import (
@@ -49,18 +51,6 @@ def progress(step: int, cost: float) -> None:
 
 def format_rows(rows, digits: int) -> list[list[str]]:
     return [[f"{r[0]:g}", *("-" if v is None else f"{v:.{digits}f}" for v in r[1:])] for r in rows]
-
-
-def print_table(rows: list[list[str]], header: list[str], markdown: bool) -> None:
-    if markdown:
-        print("| " + " | ".join(header) + " |")
-        print("|" + "|".join("---:" for _ in header) + "|")
-        for r in rows:
-            print("| " + " | ".join(r) + " |")
-        return
-    widths = [max(len(r[c]) for r in [header, *rows]) for c in range(len(header))]
-    for r in [header, ["-" * w for w in widths], *rows]:
-        print("  ".join(x.rjust(w) for x, w in zip(r, widths)))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"RMS voltage error in mV {span}, open loop from rest; {what}; order {fit.order}; "
           f"refinement {res.message} ({res.n_steps} steps)")
     print()
-    print_table(format_rows(rows, args.digits), list(RMS_TABLE_HEADER), args.markdown)
+    print_table(list(RMS_TABLE_HEADER), format_rows(rows, args.digits), markdown=args.markdown)
     for name, sec in stages:
         say(f"  {name:<28s} {sec:7.1f} s")
     say(f"  {'total':<28s} {sum(s for _, s in stages):7.1f} s")

@@ -50,7 +50,14 @@ from ._response import (
     test_response,
 )
 
-__all__ = ["NormalDampedNewton", "NormalLevenbergMarquardt", "normal_equations"]
+__all__ = ["NormalDampedNewton", "NormalLevenbergMarquardt", "normal_equations", "value_and_jacfwd"]
+
+
+def value_and_jacfwd(f: Callable[[Array], Array], x: Float[Array, " p"]) -> tuple[Array, Array]:
+    """``(f(x), J)`` with ``J[..., a] = d f(x)[...] / d x[a]`` (as ``jax.jacfwd``), from one
+    forward pass: the JVPs of the unit vectors, vmapped, share the primal computation."""
+    push = lambda t: jax.jvp(f, (x,), (t,))
+    return jax.vmap(push, out_axes=(None, -1))(jnp.eye(x.shape[0], dtype=x.dtype))
 
 
 def _local_vector(params: RefineParams, prob: Problem) -> Float[Array, "n_e p_u"]:
@@ -77,7 +84,7 @@ def normal_equations(
     def params_of(v):
         return full_params(unravel(v), prob)
 
-    params = params_of(flat)
+    params = params_of(flat)  # the local-parameter shapes and the effects' static parts
     # the shapes of one test's local parameters, to rebuild them from a flat vector
     theta0 = jax.tree.map(lambda x: x[0], local_parameters(params, prob.batch))
     sizes = [t.size for t in theta0]
@@ -92,14 +99,10 @@ def normal_equations(
         return (test_response(theta, sig, effects, prob.ocv) - y) * scale
 
     def value_and_jacobian(u, sig, y, scale):
-        basis = jnp.eye(u.shape[0], dtype=u.dtype)
-        push = lambda t: jax.jvp(lambda w: test_residual(w, sig, y, scale), (u,), (t,))
-        r, cols = jax.vmap(push, out_axes=(None, 1))(basis)
-        return r, cols
+        return value_and_jacfwd(lambda w: test_residual(w, sig, y, scale), u)
 
     b = prob.batch
-    u = _local_vector(params, prob)
-    k = jax.jacfwd(lambda v: _local_vector(params_of(v), prob))(flat)  # (n_e, p_u, P)
+    u, k = value_and_jacfwd(lambda v: _local_vector(params_of(v), prob), flat)  # (n_e, p_u), (n_e, p_u, P)
     r, a = jax.vmap(value_and_jacobian)(u, signals(b), b.y, sample_scale(b))  # (n_e, N), (n_e, N, p_u)
     ata = jnp.einsum("enu,env->euv", a, a)
     atr = jnp.einsum("enu,en->eu", a, r)
@@ -109,8 +112,7 @@ def normal_equations(
     def penalties(v):
         return penalty_residuals(params_of(v), prob.smooth_soc, prob.smooth_temperature)
 
-    rp = penalties(flat)
-    jp = jax.jacfwd(penalties)(flat)  # (n_p, P)
+    rp, jp = value_and_jacfwd(penalties, flat)  # (n_p,), (n_p, P)
     hess = hess + jp.T @ jp
     grad = grad + jp.T @ rp
     cost = 0.5 * (jnp.sum(r**2) + jnp.sum(rp**2))

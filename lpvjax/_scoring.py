@@ -22,6 +22,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from ._lapack_threads import single_thread_lapack
+from ._normal import value_and_jacfwd
 from ._response import (
     RefineParams,
     batch_response_jit,
@@ -219,8 +220,7 @@ def _projected_normal(flat, unravel, prob, u):
     pass over ``U`` (samples x rank, hundreds of MB on a multi-temperature campaign) instead of
     one per tangent."""
 
-    w, push = jax.linearize(lambda v: problem_residuals(unravel(v), prob), flat)
-    jac = jax.vmap(push, out_axes=1)(jnp.eye(flat.shape[0], dtype=flat.dtype))
+    w, jac = value_and_jacfwd(lambda v: problem_residuals(unravel(v), prob), flat)
     proj = u.T @ jnp.concatenate([w[:, None], jac], axis=1)
     uw, uj = proj[:, 0], proj[:, 1:]
     cost = jnp.maximum(w @ w - uw @ uw, 0.0)

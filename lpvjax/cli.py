@@ -369,8 +369,6 @@ def cmd_validate(args) -> int:
     from .serialization import json_safe, load_model
 
     if args.refine_steps and args.time_split is None:
-        from .errors import DataError
-
         raise DataError("lpvjax validate: --refine-steps applies only with --time-split (the parts a model is "
                         "refined on); drop it or add --time-split F.")
     if args.time_split is not None or args.leave_one_temperature_out:

@@ -47,7 +47,13 @@ from jaxtyping import Array
 
 from ._lapack_threads import single_thread_lapack
 from ._normal import NormalLevenbergMarquardt
-from ._response import X0_SCALE, full_params, problem_residuals
+from ._response import (
+    X0_SCALE,
+    full_params,
+    penalty_residuals,
+    problem_residuals,
+    sample_scale,
+)
 from ._response import Batch as Batch
 from ._response import Problem as Problem
 from ._response import RefineParams as RefineParams
@@ -161,11 +167,12 @@ class RefineResult:
 def _cost_and_rms(free: RefineParams, prob: Problem) -> tuple[Array, Array]:
     """Least-squares cost and the unweighted open-loop RMS error (mV) of every test."""
     params = full_params(free, prob)
-    res = residuals(params, prob.batch, prob.smooth_soc, prob.smooth_temperature, prob.ocv)
     b = prob.batch
-    y = batch_response(params, b, prob.ocv)
-    rms = 1e3 * jnp.sqrt(jnp.sum(((y - b.y) * b.mask) ** 2, axis=1) / jnp.sum(b.mask, axis=1))
-    return jnp.sum(res**2), rms
+    err = batch_response(params, b, prob.ocv) - b.y  # one simulation serves the cost and the RMS
+    penalties = penalty_residuals(params, prob.smooth_soc, prob.smooth_temperature)
+    cost = jnp.sum((err * sample_scale(b)) ** 2) + jnp.sum(penalties**2)
+    rms = 1e3 * jnp.sqrt(jnp.sum((err * b.mask) ** 2, axis=1) / jnp.sum(b.mask, axis=1))
+    return cost, rms
 
 
 @dataclasses.dataclass(frozen=True)
