@@ -61,7 +61,7 @@ def synthetic(args) -> None:
                             dt_s=args.dt, noise_std=args.noise, seed=args.seed)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            fit = lpvjax.fit_campaign(c, order=2, stabilise=True)
+            fit = lpvjax.fit_campaign(c, order=2, stabilise=True, kinetics=False)  # plain LPV
             plain = lpvjax.refine(fit.model, c.select(role="fit"), c.ocv, max_steps=30).model
         t1 = time.perf_counter()
         wf = find_effects(plain, [t for t in c.tests if t.role in ("fit", "validate")], c.ocv,
@@ -93,7 +93,7 @@ def plett(args) -> None:
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            fit = lpvjax.fit_campaign(sub, order=1)
+            fit = lpvjax.fit_campaign(sub, order=1, kinetics=False)
             plain = lpvjax.refine(fit.model, tests, campaign.ocv, max_steps=args.max_steps).model
         wf = find_effects(plain, tests, campaign.ocv, max_rounds=args.rounds, max_steps=args.max_steps)
         names = " -> ".join(e["name"] for e in wf.effects) or "none"

@@ -37,6 +37,9 @@ from .isothermal import IdentifyOptions as IdentifyOptions
 from .isothermal import equivalent_circuit as equivalent_circuit
 from .isothermal import identify_isothermal as identify_isothermal
 from .iterative import identify_iterative as identify_iterative
+from .kinetics import KineticsFit as KineticsFit
+from .kinetics import effective_current as effective_current
+from .kinetics import identify_kinetics as identify_kinetics
 from .localise import localise as localise
 from .model import LPVModel as LPVModel
 from .model import from_isothermal as from_isothermal

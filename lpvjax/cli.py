@@ -204,6 +204,7 @@ def cmd_fit(args) -> int:
             order_rule=args.order_rule,
             progress=progress,
             stabilise=args.stabilise,
+            kinetics=not args.linear_current,
         )
     except LpvjaxError as e:
         msg = _fit_context(campaign, current[0], e)
@@ -227,6 +228,7 @@ def cmd_fit(args) -> int:
                                 for r in fit.isothermal},
             "fit_rms_mv": {f"{r.model.temperature_c:g}": r.rms_mv.tolist() for r in fit.isothermal},
             "notes": [n for r in fit.isothermal for n in r.model.notes],
+            "kinetics": fit.kinetics,
         }
 
     model, kind, status, message = fit.model, "subspace", None, None
@@ -664,7 +666,7 @@ def _demo_diagnosis(out: Path, seed: int) -> tuple[list[str], list[tuple[str, fl
                          seed=seed, dt_s=2.0, noise_std=1e-4)
     lines.append("--- discrepancy workflow: a twin campaign (25 degC, 0.1 mV noise) whose cell has LFP "
                  "hysteresis (M = 15 mV, M0 = 3 mV, gamma = 40), which the plain LPV model lacks")
-    plain = refine(fit_campaign(twin, order=2).model, twin.select(role="fit"), twin.ocv, max_steps=30).model
+    plain = refine(fit_campaign(twin, order=2, kinetics=False).model, twin.select(role="fit"), twin.ocv, max_steps=30).model
     stages.append(("twin campaign: plain LPV model (subspace + refine)", time.perf_counter() - t0))
     t0 = time.perf_counter()
     wf = find_effects(plain, [t for t in twin.tests if t.role in ("fit", "validate")], twin.ocv, max_rounds=1)
@@ -852,6 +854,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="kept for scripts: the default identification already bounds every mode to time "
                         "constants in [period/5, a quarter of the longest test] and keeps resistances positive "
                         "(lpvjax.physical), so this adds nothing")
+    f.add_argument("--linear-current", action="store_true",
+                   help="skip the Butler-Volmer search (lpvjax.kinetics): the model stays linear in current, "
+                        "as in the paper")
     f.add_argument("--refine", action="store_true", help="refine all temperatures jointly after identification")
     f.add_argument("--max-steps", type=_at_least(1), default=100, help="Levenberg-Marquardt step budget for --refine")
     f.add_argument("-o", "--output", metavar="MODEL_JSON", required=True,

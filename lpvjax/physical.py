@@ -120,8 +120,15 @@ def _node_inverse(knots: np.ndarray) -> np.ndarray:
     return np.linalg.inv(node_matrix(knots))
 
 
+def branch_filter(mu: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """Every input channel filtered by every branch, ``f_k[t] = sum_{j<t} lam_k^(t-1-j) mu[j]``: (n, m, N)."""
+    N = mu.shape[0]
+    lam = np.asarray(lam, np.float64)
+    return linear_recurrence(lam[:, None, None], np.broadcast_to(np.asarray(mu).T[None], (lam.size,) + mu.T.shape))[..., :N]
+
+
 def fit_standard_form(
-    data: Sequence[tuple[np.ndarray, np.ndarray]],
+    data: Sequence[tuple[np.ndarray, ...]],
     lam: np.ndarray,
     knots: np.ndarray,
     *,
@@ -132,7 +139,11 @@ def fit_standard_form(
     """``B``, ``D``, ``x0`` of ``x+ = diag(lam) x + B mu``, ``y = -sum(x) + D mu`` with positive resistances.
 
     ``data`` is one ``(mu (N, 2(s+1)), y (N,))`` pair per test (scheduling
-    input and over-voltage in V).  Minimises the open-loop squared error of
+    input and over-voltage in V), or ``(mu, y, mu_d)`` whose ``mu_d`` is the
+    scheduling input of the feed-through alone (the series resistance then multiplies
+    an effective current, e.g. :func:`lpvjax.kinetics.effective_current`), or
+    ``(mu, y, mu_d, filt)`` with ``filt = branch_filter(mu, lam)`` computed once (a caller
+    that refits the same tests many times).  Minimises the open-loop squared error of
     all tests (one free initial state each) subject to ``R_k(node) =
     b_k(node) / (1 - lam_k) >= floor`` and ``R0(node) = -D(node) >= floor``
     at every SoC node and direction, with ``floor = floor_fraction`` times the
@@ -153,11 +164,12 @@ def fit_standard_form(
     r = np.zeros(p)
     yy = 0.0
     schur = []  # per test (G_px, G_xx^+, h_x): the initial state follows from the gains
-    for mu, y in data:
+    for mu, y, *rest in data:
+        mu_d = rest[0] if rest else mu
         N = y.size
         # regressors: column (k, j) = -filter_lam_k(mu_j), then D columns mu_j
-        filt = linear_recurrence(lam[:, None, None], np.broadcast_to(mu.T[None], (n, m, N)))[..., :-1]
-        phi = np.concatenate([-filt.reshape(n * m, N).T, mu], axis=1) @ tmat  # (N, p), node-value basis
+        filt = rest[1] if len(rest) > 1 else branch_filter(mu, lam)
+        phi = np.concatenate([-filt.reshape(n * m, N).T, mu_d], axis=1) @ tmat  # (N, p), node-value basis
         xcol = -(lam[None, :] ** np.arange(N)[:, None])  # x0 response (N, n)
         g_pp, g_px, g_xx = phi.T @ phi, phi.T @ xcol, xcol.T @ xcol
         h_p, h_x = phi.T @ y, xcol.T @ y

@@ -19,7 +19,9 @@ from .campaign import Campaign
 from .coverage import KNOT_MARGIN, REST_C_RATE, Coverage, excited_range, expand_knots, identifiable_knots, tie_uncovered
 from .data import Test
 from .errors import DataError, FitError, LpvjaxError
-from .isothermal import IdentifyOptions, IsothermalResult, identify_isothermal
+from .effects import ButlerVolmer, ExtendedModel
+from .isothermal import IdentifyOptions, IsothermalResult, identify_isothermal, prepare
+from .kinetics import fraction_logit, identify_kinetics, rms_mv
 from .model import LPVModel, check_temperatures, from_isothermal
 from .ocv import OCVTable
 from .scheduling import validate_knots
@@ -78,15 +80,20 @@ class CampaignFit(eqx.Module):
     """Result of :func:`fit_campaign`: the LPV model and the isothermal results.
 
     ``knees`` are the end-of-discharge trims; ``coverage`` says, per temperature, which of
-    the campaign's knots its data identified and how the others were filled in.
+    the campaign's knots its data identified and how the others were filled in;
+    ``kinetics`` is the report of the Butler-Volmer search (:mod:`lpvjax.kinetics`; empty
+    when it was not run).  ``model`` is an :class:`~lpvjax.effects.ExtendedModel` with the
+    effect ``current_dependent_resistance`` where that search kept it, else an
+    :class:`~lpvjax.model.LPVModel`.
     """
 
-    model: LPVModel
+    model: LPVModel | ExtendedModel
     isothermal: tuple[IsothermalResult, ...]
     order: int = eqx.field(static=True)
     order_votes: tuple[tuple[float, int], ...] = eqx.field(static=True)
     knees: tuple[Knee, ...] = eqx.field(static=True, default=())
     coverage: tuple[Coverage, ...] = eqx.field(static=True, default=())
+    kinetics: str = eqx.field(static=True, default="")
 
 
 def fit_campaign(
@@ -94,6 +101,7 @@ def fit_campaign(
     *,
     soc_knots: Sequence[float] | None = None,
     options: IdentifyOptions | None = None,
+    kinetics: bool = True,
     progress: Callable[[str], None] | None = None,
     **keywords,
 ) -> CampaignFit:
@@ -114,7 +122,11 @@ def fit_campaign(
     ``max_tau_s``: see :func:`~lpvjax.isothermal.identify_isothermal` (every isothermal
     model stable, with positive resistances at every SoC node).  ``trim_knee`` cuts each
     fit test's end-of-discharge knee (:mod:`lpvjax.trim`) before the knots are placed;
-    the trims are in ``CampaignFit.knees``.
+    the trims are in ``CampaignFit.knees``.  ``kinetics`` (default on) searches, with the
+    time constants fixed, for a Butler-Volmer part of the series resistance shared by all
+    temperatures (:func:`lpvjax.kinetics.identify_kinetics`) and keeps it only where the fit
+    tests show it (BIC, and at least 1 % lower fit RMS); ``False`` keeps the model linear in
+    current.
 
     The identification settings (``order``, ``max_order`` (default 6), ``block_rows``,
     ``method``, ``period_s``, ``order_rule``, ``stabilise``, ``physical``, ``max_tau_s``,
@@ -183,6 +195,15 @@ def fit_campaign(
             common -= 1
     else:
         common = order
+    kin_report, fraction = "", 0.0
+    if kinetics:
+        data = {t: [prepare(x, ocv, results[t].model.knots, results[t].model.dt_s) for x in select(t)] for t in temps}
+        kin = identify_kinetics(data, {t: results[t].model for t in temps})
+        kin_report, fraction = kin.report, kin.fraction
+        say(kin_report)
+        if fraction > 0:
+            results = {t: eqx.tree_at(lambda r: (r.model, r.rms_mv), results[t],
+                                      (kin.models[t], rms_mv(data[t], kin.models[t], fraction))) for t in temps}
     iso, coverage = _on_campaign_knots([results[t] for t in temps], [used[t] for t in temps], knots,
                                        [covered[t] for t in temps])
     for c in coverage:
@@ -190,7 +211,9 @@ def fit_campaign(
             say(c.describe())
     model = from_isothermal([r.model for r in iso])
     check_temperature_labels(model, campaign)
-    return CampaignFit(model, iso, int(common), votes, knees, coverage)
+    if fraction > 0:
+        model = ExtendedModel(model, (ButlerVolmer(np.asarray(fraction_logit(fraction))),))
+    return CampaignFit(model, iso, int(common), votes, knees, coverage, kin_report)
 
 
 def _check_some_temperature_identifies(knots: np.ndarray, used: dict, covered: dict) -> None:

@@ -36,7 +36,8 @@ def _plain(*hidden: str):
                         dt_s=2.0, noise_std=1e-4)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        fit = fit_campaign(c, order=2, stabilise=True)  # (SoC drift makes the slowest mode an integrator)
+        fit = fit_campaign(c, order=2, stabilise=True, kinetics=False)  # plain: linear in current
+        # (stabilise: SoC drift makes the slowest mode an integrator)
         model = refine(fit.model, c.select(role="fit"), c.ocv, max_steps=30).model
     return c, model
 

@@ -1,0 +1,219 @@
+"""Butler-Volmer series resistance identified with the subspace model, before any refinement.
+
+An LPV model is linear in current, an electrochemical cell is not: its
+charge-transfer over-voltage grows less than linearly with current (Butler-Volmer
+kinetics), so a model fitted on 1-2 C steps over-predicts the drop of a 3 C
+pulse.  The library effect ``current_dependent_resistance``
+(:class:`lpvjax.effects.ButlerVolmer`) models it: a part ``f`` of the series
+resistance ``R0`` follows ``b asinh(f R0 i / b)``, ``b = R_gas T / (alpha F)``.
+
+For a given ``f`` and known ``R0(z, dir)`` that drop is ``R0`` times an
+effective current (:func:`effective_current`)
+
+    ``i_eff = (1 - f) i + b / (f R0) asinh(f R0 i / b)``,
+
+so the standard-form fit of :func:`lpvjax.physical.fit_standard_form` stays a
+linear least squares in ``B`` and ``D`` with ``i_eff`` in place of ``i`` in the
+feed-through alone.  ``R0`` is what that fit returns; a few fixed-point passes
+make the two agree.  ``f`` is one number for all temperatures, as in the effect
+(``b`` carries the temperature), and is chosen on a grid by the summed squared
+error of every temperature's fit tests.  It is kept only where it passes the
+Bayesian information criterion against ``f = 0`` (the plain LPV model) and
+lowers the fit RMS by at least :data:`MIN_GAIN`; otherwise the plain model stands
+and the report says why.  Data from an equivalent circuit linear in current
+therefore keep the plain model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from ._constants import FARADAY, KELVIN, R_GAS
+from ._lti import lti_outputs
+from .isothermal import DIRECTIONS, IsothermalModel, Prepared
+from .physical import branch_filter, fit_standard_form
+from .scheduling import spline_design
+
+#: Fractions ``f`` of R0 tried (a grid: the summed error is cheap to evaluate, and smooth in f).
+FRACTIONS = (0.1, 0.2, 0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99)
+#: Fixed-point passes between the effective current and the fitted R0.
+PASSES = 3
+#: Smallest relative fall of the fit RMS for which the effect is kept.
+MIN_GAIN = 0.01
+#: The effect's transfer coefficient (fixed, see :class:`lpvjax.effects.ButlerVolmer`).
+ALPHA = 0.5
+
+
+def effective_current(current_a: np.ndarray, r0_ohm: np.ndarray, fraction: float, temperature_c: float,
+                      alpha: float = ALPHA) -> np.ndarray:
+    """``i_eff`` (A) with ``R0 i_eff = (1 - f) R0 i + b asinh(f R0 i / b)``, ``b = R T / (alpha F)``.
+
+    ``current_a`` and ``r0_ohm`` are per sample (A, positive on discharge; ohm, > 0).
+    """
+    i = np.asarray(current_a, np.float64)
+    if fraction <= 0.0:
+        return i
+    b = R_GAS * (temperature_c + KELVIN) / (alpha * FARADAY)
+    g = fraction * np.asarray(r0_ohm, np.float64) / b  # 1/A
+    return (1.0 - fraction) * i + fraction * np.arcsinh(g * i) / g
+
+
+def _mu(design: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """:func:`~lpvjax.scheduling.scheduling_input` from the spline design rows ``[1, L(z)]`` (N, s+1)."""
+    return np.concatenate([design * np.minimum(current, 0.0)[:, None], design * np.maximum(current, 0.0)[:, None]], 1)
+
+
+def series_resistance(model: IsothermalModel, current_a: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """``R0`` (ohm) of ``model`` at each sample's SoC ``z`` and current direction (discharge at zero)."""
+    return _r0(model, np.asarray(spline_design(z, model.knots)), np.asarray(current_a, np.float64))
+
+
+def _r0(model: IsothermalModel, design: np.ndarray, current: np.ndarray) -> np.ndarray:
+    s1 = design.shape[1]
+    d = np.asarray(model.D, np.float64)[0]
+    return np.where(current < 0.0, -(design @ d[:s1]), -(design @ d[s1:]))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Test:
+    """What every refit of one prepared test reuses: its signals, spline design and branch filters."""
+
+    mu: np.ndarray
+    y: np.ndarray
+    current: np.ndarray
+    design: np.ndarray
+    filt: np.ndarray
+
+    @classmethod
+    def of(cls, p: Prepared, model: IsothermalModel) -> _Test:
+        return cls(p.mu, p.y, np.asarray(p.test.current_a, np.float64), np.asarray(spline_design(p.z, model.knots)),
+                   branch_filter(p.mu, np.real(np.diag(model.A))))
+
+    def feedthrough_input(self, model: IsothermalModel, fraction: float) -> np.ndarray:
+        r0 = np.maximum(_r0(model, self.design, self.current), 1e-9)
+        return _mu(self.design, effective_current(self.current, r0, fraction, model.temperature_c))
+
+
+def feedthrough_input(p: Prepared, model: IsothermalModel, fraction: float) -> np.ndarray:
+    """The scheduling input of the feed-through (N, 2(s+1)): ``mu`` of the effective current of ``model``'s R0."""
+    i = np.asarray(p.test.current_a, np.float64)
+    design = np.asarray(spline_design(p.z, model.knots))
+    return _mu(design, effective_current(i, np.maximum(_r0(model, design, i), 1e-9), fraction, model.temperature_c))
+
+
+def rms_mv(data: Sequence[Prepared], model: IsothermalModel, fraction: float) -> np.ndarray:
+    """Open-loop RMS error (mV) of each test from a zero state, part ``fraction`` of R0 Butler-Volmer."""
+    sims = lti_outputs(model.A, model.B, model.C, np.zeros_like(model.D), [p.mu for p in data])
+    out = []
+    for y, p in zip(sims, data):
+        pred = y[:, 0] + feedthrough_input(p, model, fraction) @ model.D[0]
+        out.append(1e3 * np.sqrt(np.mean((pred - p.y) ** 2)))
+    return np.array(out)
+
+
+def fraction_logit(fraction: float) -> float:
+    """``logit(f)``, the parameter of :class:`lpvjax.effects.ButlerVolmer`."""
+    return float(np.log(fraction / (1.0 - fraction)))
+
+
+@dataclasses.dataclass(frozen=True)
+class IsothermalKinetics:
+    """The standard-form refit at one temperature for one fraction ``f``.
+
+    Attributes:
+        model: the isothermal model with ``B`` and ``D`` refitted on the effective current.
+        sse: squared error (V^2) of its fit tests, initial states free.
+        moved: the positivity bound's report (see :func:`lpvjax.physical.fit_standard_form`).
+    """
+
+    model: IsothermalModel
+    sse: float
+    moved: tuple[str, ...]
+
+
+def fit_isothermal(data: Sequence[Prepared], model: IsothermalModel, fraction: float,
+                   passes: int = PASSES) -> IsothermalKinetics:
+    """Refit ``B`` and ``D`` of the diagonal standard-form ``model`` with part ``fraction`` of R0 Butler-Volmer.
+
+    ``data`` are the prepared fit tests ``model`` was identified on (same knots and period);
+    the time constants stay.  ``fraction = 0`` is the plain fit.
+    """
+    return _fit(model, [_Test.of(p, model) for p in data], fraction, passes)
+
+
+def _fit(model: IsothermalModel, tests: Sequence[_Test], fraction: float, passes: int = PASSES) -> IsothermalKinetics:
+    lam = np.real(np.diag(model.A))
+    knots = np.asarray(model.knots)
+    current = model  # the R0 inside the effective current: the last pass's
+    fit = None
+    for _ in range(passes if fraction > 0 else 1):
+        rows = [(t.mu, t.y, t.feedthrough_input(current, fraction), t.filt) for t in tests]
+        fit = fit_standard_form(rows, lam, knots)
+        current = _with_bd(model, fit.B, fit.D)
+    assert fit is not None
+    return IsothermalKinetics(current, fit.sse, fit.moved)
+
+
+def _with_bd(model: IsothermalModel, B: np.ndarray, D: np.ndarray) -> IsothermalModel:
+    return IsothermalModel(model.temperature_c, model.dt_s, model.knots, model.A, B, model.C, D, model.form,
+                           model.singular_values, model.notes, model.soc_range)
+
+
+@dataclasses.dataclass(frozen=True)
+class KineticsFit:
+    """The campaign's choice of the Butler-Volmer fraction (:func:`identify_kinetics`).
+
+    Attributes:
+        fraction: the fraction ``f`` of R0 kept (0: the plain LPV model stands).
+        models: the isothermal models for that choice, by temperature (degC).
+        rms_mv: fit RMS (mV, all fit tests, initial states free) of each fraction tried,
+            ``{f: rms}``, 0 included.
+        bic_gain: ``N ln(SSE_0 / SSE_f) - ln N`` of the best fraction (> 0 passes).
+        report: one line that says what was chosen and why.
+    """
+
+    fraction: float
+    models: dict[float, IsothermalModel]
+    rms_mv: dict[float, float]
+    bic_gain: float
+    report: str
+
+
+def identify_kinetics(data: Mapping[float, Sequence[Prepared]], models: Mapping[float, IsothermalModel],
+                      fractions: Sequence[float] = FRACTIONS, min_gain: float = MIN_GAIN) -> KineticsFit:
+    """Choose the Butler-Volmer fraction of R0 shared by every temperature, on the fit tests.
+
+    ``data[T]`` are the prepared fit tests of temperature ``T`` and ``models[T]`` their plain
+    diagonal standard-form model.  Every fraction of ``fractions`` is fitted at every
+    temperature (:func:`fit_isothermal`); the one with the lowest summed squared error is kept
+    if it passes the BIC against the plain model and lowers the fit RMS by at least
+    ``min_gain`` (relative).
+    """
+    temps = sorted(models)
+    n = sum(p.y.size for T in temps for p in data[T])
+    cache = {T: [_Test.of(p, models[T]) for p in data[T]] for T in temps}
+    plain = {T: _fit(models[T], cache[T], 0.0) for T in temps}
+    sse = {0.0: sum(f.sse for f in plain.values())}
+    fits = {0.0: plain}
+    for f in sorted(fractions):  # upward from f = 0 while the error falls (it is unimodal in f)
+        fits[f] = {T: _fit(models[T], cache[T], f) for T in temps}
+        sse[f] = sum(x.sse for x in fits[f].values())
+        if sse[f] > min(sse.values()):
+            break
+    rms = {f: 1e3 * float(np.sqrt(max(s, 0.0) / n)) for f, s in sse.items()}
+    best = min((f for f in sse if f > 0), key=lambda f: sse[f])
+    bic = float(n * np.log(max(sse[0.0], 1e-300) / max(sse[best], 1e-300)) - np.log(n))
+    gain = 1.0 - rms[best] / rms[0.0] if rms[0.0] > 0 else 0.0
+    keep = bic > 0.0 and gain >= min_gain
+    what = (f"Butler-Volmer series resistance: best fraction tried {best:g} of R0 (fit RMS {rms[0.0]:.3g} -> "
+            f"{rms[best]:.3g} mV over {len(temps)} temperature(s), BIC gain {bic:.3g})")
+    if keep:
+        report = f"{what}; kept (the over-voltage grows less than linearly with current)"
+    else:
+        why = "fails the BIC" if bic <= 0 else f"gains under {100 * min_gain:g} %"
+        report = f"{what}; not kept: it {why}, the model stays linear in current"
+    chosen = best if keep else 0.0
+    return KineticsFit(chosen, {T: fits[chosen][T].model for T in temps}, rms, bic, report)

@@ -1,0 +1,69 @@
+"""The Butler-Volmer search of the subspace stage (lpvjax.kinetics) against known truth."""
+
+import functools
+import warnings
+
+import numpy as np
+import pytest
+
+import lpvjax.synthetic as S
+from lpvjax._constants import FARADAY, KELVIN, R_GAS
+from lpvjax.effects import ExtendedModel
+from lpvjax.kinetics import effective_current
+from lpvjax.model import LPVModel
+from lpvjax.pipeline import fit_campaign, validate_campaign
+
+TEMPS = (5.0, 35.0)
+
+
+@functools.cache
+def _campaign(fraction: float | None):
+    effects = S.Effects() if fraction is None else S.Effects(current_dependent_resistance=S.ButlerVolmer(fraction=fraction))
+    return S.make_campaign(temperatures=TEMPS, validate_temperatures=TEMPS, effects=effects, dt_s=2.0,
+                           noise_std=1e-4, seed=3)
+
+
+def _fit(campaign, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return fit_campaign(campaign, order=2, **kw)
+
+
+def test_effective_current_is_the_butler_volmer_drop_per_ohm():
+    i = np.linspace(-15.0, 15.0, 61)
+    r0, f, temp = 0.02, 0.7, 10.0
+    b = R_GAS * (temp + KELVIN) / (0.5 * FARADAY)
+    drop = (1 - f) * r0 * i + b * np.arcsinh(f * r0 * i / b)  # lpvjax.synthetic's truth
+    np.testing.assert_allclose(r0 * effective_current(i, np.full_like(i, r0), f, temp), drop, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(effective_current(i, np.full_like(i, r0), 0.0, temp), i)
+    small = np.array([1e-4, -1e-4])
+    np.testing.assert_allclose(effective_current(small, np.full(2, r0), f, temp), small, rtol=1e-6)
+
+
+def test_hidden_butler_volmer_is_found_and_simulates_as_fitted():
+    c = _campaign(0.6)
+    fit = _fit(c)
+    assert isinstance(fit.model, ExtendedModel), fit.kinetics
+    assert fit.model.effect_names == ("current_dependent_resistance",)
+    f = fit.model.effects[0].physical()["fraction_of_r0"]
+    assert 0.5 - 1e-9 <= f <= 0.7 + 1e-9, fit.kinetics  # the grid points around the truth, 0.6
+    assert "kept" in fit.kinetics and "not kept" not in fit.kinetics
+    scores = validate_campaign(fit.model, c)
+    # what the search fitted is what the simulator (the refinement's response) computes
+    iso = {r.model.temperature_c: r.rms_mv for r in fit.isothermal}
+    for s in scores:
+        if s.role == "fit":
+            assert s.rms_mv == pytest.approx(float(iso[s.temperature_c][0]), rel=1e-6)
+    plain = validate_campaign(_fit(c, kinetics=False).model, c)
+    held = [s.rms_mv for s in scores if s.role == "validate"]
+    held_plain = [s.rms_mv for s in plain if s.role == "validate"]
+    # the plain model, linear in current, cannot extrapolate to the pulses' currents
+    assert all(h < 0.5 * p for h, p in zip(held, held_plain)), (held, held_plain)
+
+
+def test_a_cell_linear_in_current_keeps_the_plain_model():
+    fit = _fit(_campaign(None))
+    assert isinstance(fit.model, LPVModel) and "not kept" in fit.kinetics, fit.kinetics
+    off = _fit(_campaign(None), kinetics=False)
+    assert off.kinetics == ""
+    np.testing.assert_array_equal(np.asarray(off.model.r0_coef), np.asarray(fit.model.r0_coef))
