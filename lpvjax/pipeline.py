@@ -126,7 +126,8 @@ def fit_campaign(
     time constants fixed, for a Butler-Volmer part of the series resistance shared by all
     temperatures (:func:`lpvjax.kinetics.identify_kinetics`) and keeps it only where the fit
     tests show it (BIC, and at least 1 % lower fit RMS); ``False`` keeps the model linear in
-    current.
+    current.  The search refits the physical standard form, so with ``physical=False``
+    (the plain subspace result) it is skipped and ``CampaignFit.kinetics`` says so.
 
     The identification settings (``order``, ``max_order`` (default 6), ``block_rows``,
     ``method``, ``period_s``, ``order_rule``, ``stabilise``, ``physical``, ``max_tau_s``,
@@ -196,7 +197,11 @@ def fit_campaign(
     else:
         common = order
     kin_report, fraction = "", 0.0
-    if kinetics:
+    if kinetics and not opt.physical:
+        kin_report = ("Butler-Volmer series resistance: not searched with physical=False (the plain subspace "
+                      "result is kept as identified); the model stays linear in current")
+        say(kin_report)
+    elif kinetics:
         data = {t: [prepare(x, ocv, results[t].model.knots, results[t].model.dt_s) for x in select(t)] for t in temps}
         kin = identify_kinetics(data, {t: results[t].model for t in temps})
         kin_report, fraction = kin.report, kin.fraction

@@ -67,3 +67,8 @@ def test_a_cell_linear_in_current_keeps_the_plain_model():
     off = _fit(_campaign(None), kinetics=False)
     assert off.kinetics == ""
     np.testing.assert_array_equal(np.asarray(off.model.r0_coef), np.asarray(fit.model.r0_coef))
+
+
+def test_raw_models_are_not_searched_and_the_fit_says_so():
+    fit = _fit(_campaign(0.6), physical=False, stabilise=True)
+    assert isinstance(fit.model, LPVModel) and "not searched" in fit.kinetics, fit.kinetics
