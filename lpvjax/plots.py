@@ -36,6 +36,7 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import LogFormatter
 
 from ._io import atomic_open
+from .effects import ExtendedModel
 from .errors import LpvjaxError
 from .isothermal import (
     DIRECTIONS,
@@ -76,15 +77,28 @@ def _figure(width: float = 6.4, height: float = 4.4) -> Figure:
     return Figure(figsize=(width, height), layout="constrained")
 
 
+def _held(model):
+    """The model a result holds (``CampaignFit``, ``RefineResult``), or ``model`` itself."""
+    inner = getattr(model, "model", None)
+    if not isinstance(model, (LPVModel, ExtendedModel)) and isinstance(inner, (LPVModel, ExtendedModel)):
+        return inner
+    return model
+
+
 def _lpv_model(model, what: str) -> LPVModel:
-    """An :class:`LPVModel` from the model itself, an isothermal model or a result holding one."""
+    """An :class:`LPVModel` from the model itself, an isothermal model or a result holding one.
+
+    An :class:`~lpvjax.effects.ExtendedModel` gives its base model: the parameter figures
+    show the base model's R0, R_k and tau_k (with ``current_dependent_resistance`` R0 is
+    the small-current series resistance)."""
     if isinstance(model, IsothermalResult):
         model = model.model
     if isinstance(model, IsothermalModel):
         equivalent_circuit(model, np.array([0.5]))  # raises, saying why, if there is no RC reading
         return from_isothermal([model])
-    if not isinstance(model, LPVModel) and isinstance(getattr(model, "model", None), LPVModel):
-        model = model.model  # CampaignFit, RefineResult
+    model = _held(model)
+    if isinstance(model, ExtendedModel):
+        model = model.base
     if not isinstance(model, LPVModel):
         raise LpvjaxError(
             f"{what}: expected an LPVModel (or an IsothermalModel / fit result holding one), got "
@@ -249,7 +263,8 @@ def voltage_fit(model, test, ocv, *, x0=None, extrapolate: bool = False, title: 
             f"voltage_fit: {test.source} is at {test.temperature_c:g} degC but the isothermal model was "
             f"identified at {iso.temperature_c:g} degC; pass the LPVModel, or extrapolate=True."
         )
-    lpv = _lpv_model(model, "voltage_fit")
+    held = _held(model)
+    lpv = held if isinstance(held, ExtendedModel) else _lpv_model(model, "voltage_fit")  # effects simulated too
     sim = simulate(lpv, test, ocv, x0=x0, extrapolate=extrapolate)
     t_h = (np.asarray(test.time_s) - float(test.time_s[0])) / 3600.0
     v_sim = np.asarray(sim.voltage_v)

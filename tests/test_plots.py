@@ -122,6 +122,22 @@ def test_voltage_fit(setup, scores):
         plots.voltage_fit(fit.model, hot, c.ocv)
 
 
+def test_extended_model_simulates_its_effects_and_plots_its_base(setup):
+    from lpvjax.effects import ButlerVolmer, ExtendedModel
+
+    c, fit = setup
+    ext = ExtendedModel(fit.model, (ButlerVolmer(jnp.asarray(1.5)),))
+    test = c.select(role="validate", temperature_c=15.0)[0]
+    fig = plots.voltage_fit(ext, test, c.ocv)
+    (sim_line,) = [ln for ln in fig.axes[0].get_lines() if ln.get_label().startswith("simulated")]
+    with_effect = np.asarray(simulate(ext, test, c.ocv).voltage_v)
+    np.testing.assert_allclose(sim_line.get_ydata(), with_effect)
+    assert np.max(np.abs(with_effect - np.asarray(simulate(fit.model, test, c.ocv).voltage_v))) > 1e-3
+    # the parameter figures show the base model's parameters
+    for a, b in zip(plots.r0_vs_soc(ext, 15.0).axes[0].get_lines(), plots.r0_vs_soc(fit.model, 15.0).axes[0].get_lines()):
+        np.testing.assert_array_equal(a.get_ydata(), b.get_ydata())
+
+
 def test_r0_vs_soc_lpv_and_isothermal(setup):
     _, fit = setup
     z = np.linspace(0.0, 1.0, 101)
