@@ -203,10 +203,17 @@ def fit_campaign(
         say(kin_report)
     elif kinetics:
         data = {t: [prepare(x, ocv, results[t].model.knots, results[t].model.dt_s) for x in select(t)] for t in temps}
-        kin = identify_kinetics(data, {t: results[t].model for t in temps})
-        kin_report, fraction = kin.report, kin.fraction
+        try:
+            kin = identify_kinetics(data, {t: results[t].model for t in temps})
+        except (LpvjaxError, np.linalg.LinAlgError, FloatingPointError, ValueError) as e:
+            # the linear models stand: a search that cannot run must not cost the user the fit
+            kin = None
+            kin_report = (f"Butler-Volmer series resistance: the search failed ({type(e).__name__}: "
+                          f"{str(e)[:200]}); the model stays linear in current")
+        else:
+            kin_report, fraction = kin.report, kin.fraction
         say(kin_report)
-        if fraction > 0:
+        if kin is not None and fraction > 0:
             results = {t: eqx.tree_at(lambda r: (r.model, r.rms_mv), results[t],
                                       (kin.models[t], rms_mv(data[t], kin.models[t], fraction))) for t in temps}
     iso, coverage = _on_campaign_knots([results[t] for t in temps], [used[t] for t in temps], knots,

@@ -72,3 +72,15 @@ def test_a_cell_linear_in_current_keeps_the_plain_model():
 def test_raw_models_are_not_searched_and_the_fit_says_so():
     fit = _fit(_campaign(0.6), physical=False, stabilise=True)
     assert isinstance(fit.model, LPVModel) and "not searched" in fit.kinetics, fit.kinetics
+
+
+def test_a_search_that_fails_keeps_the_linear_fit(monkeypatch):
+    import lpvjax.pipeline as P
+
+    def broken(*a, **k):
+        raise np.linalg.LinAlgError("SVD did not converge")
+
+    monkeypatch.setattr(P, "identify_kinetics", broken)
+    fit = _fit(_campaign(0.6))
+    assert isinstance(fit.model, LPVModel)
+    assert "search failed (LinAlgError: SVD did not converge)" in fit.kinetics, fit.kinetics
