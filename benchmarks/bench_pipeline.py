@@ -44,6 +44,7 @@ STAGES = [
     ("RMS simulations (isothermal, batched)", isothermal, "lti_outputs"),
     ("order search (per temperature)", isothermal, "_identify_physical"),
     ("identify one temperature", isothermal, "identify_isothermal"),
+    ("Butler-Volmer search (kinetics)", pipeline, "identify_kinetics"),
     ("fit_campaign", pipeline, "fit_campaign"),
     ("validate_campaign", pipeline, "validate_campaign"),
 ]
