@@ -35,7 +35,6 @@ from ._constants import FARADAY, KELVIN, R_GAS
 from ._lti import lti_outputs
 from .isothermal import DIRECTIONS, IsothermalModel, Prepared
 from .physical import branch_filter, fit_standard_form
-from .scheduling import spline_design
 
 #: Fractions ``f`` of R0 tried (a grid: the summed error is cheap to evaluate, and smooth in f).
 FRACTIONS = (0.1, 0.2, 0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99)
@@ -61,6 +60,13 @@ def effective_current(current_a: np.ndarray, r0_ohm: np.ndarray, fraction: float
     return (1.0 - fraction) * i + fraction * np.arcsinh(g * i) / g
 
 
+def _design(z: np.ndarray, knots: np.ndarray) -> np.ndarray:
+    """:func:`~lpvjax.scheduling.spline_design` on the host, ``[1, max(z - knot, 0) ...]`` (N, s+1): no
+    device program per test length."""
+    z = np.asarray(z, np.float64)[:, None]
+    return np.concatenate([np.ones_like(z), np.maximum(z - np.asarray(knots, np.float64)[None, :], 0.0)], axis=1)
+
+
 def _mu(design: np.ndarray, current: np.ndarray) -> np.ndarray:
     """:func:`~lpvjax.scheduling.scheduling_input` from the spline design rows ``[1, L(z)]`` (N, s+1)."""
     return np.concatenate([design * np.minimum(current, 0.0)[:, None], design * np.maximum(current, 0.0)[:, None]], 1)
@@ -68,7 +74,7 @@ def _mu(design: np.ndarray, current: np.ndarray) -> np.ndarray:
 
 def series_resistance(model: IsothermalModel, current_a: np.ndarray, z: np.ndarray) -> np.ndarray:
     """``R0`` (ohm) of ``model`` at each sample's SoC ``z`` and current direction (discharge at zero)."""
-    return _r0(model, np.asarray(spline_design(z, model.knots)), np.asarray(current_a, np.float64))
+    return _r0(model, _design(z, model.knots), np.asarray(current_a, np.float64))
 
 
 def _r0(model: IsothermalModel, design: np.ndarray, current: np.ndarray) -> np.ndarray:
@@ -89,7 +95,7 @@ class _Test:
 
     @classmethod
     def of(cls, p: Prepared, model: IsothermalModel) -> _Test:
-        return cls(p.mu, p.y, np.asarray(p.test.current_a, np.float64), np.asarray(spline_design(p.z, model.knots)),
+        return cls(p.mu, p.y, np.asarray(p.test.current_a, np.float64), _design(p.z, model.knots),
                    branch_filter(p.mu, np.real(np.diag(model.A))))
 
     def feedthrough_input(self, model: IsothermalModel, fraction: float) -> np.ndarray:
@@ -100,7 +106,7 @@ class _Test:
 def feedthrough_input(p: Prepared, model: IsothermalModel, fraction: float) -> np.ndarray:
     """The scheduling input of the feed-through (N, 2(s+1)): ``mu`` of the effective current of ``model``'s R0."""
     i = np.asarray(p.test.current_a, np.float64)
-    design = np.asarray(spline_design(p.z, model.knots))
+    design = _design(p.z, model.knots)
     return _mu(design, effective_current(i, np.maximum(_r0(model, design, i), 1e-9), fraction, model.temperature_c))
 
 

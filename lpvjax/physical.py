@@ -31,7 +31,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._recurrence import linear_recurrence
 from .scheduling import node_matrix
 
 #: Node values are kept at or above this fraction of the median |value| of their gain.
@@ -122,9 +121,16 @@ def _node_inverse(knots: np.ndarray) -> np.ndarray:
 
 def branch_filter(mu: np.ndarray, lam: np.ndarray) -> np.ndarray:
     """Every input channel filtered by every branch, ``f_k[t] = sum_{j<t} lam_k^(t-1-j) mu[j]``: (n, m, N)."""
-    N = mu.shape[0]
+    mu = np.asarray(mu, np.float64)
     lam = np.asarray(lam, np.float64)
-    return linear_recurrence(lam[:, None, None], np.broadcast_to(np.asarray(mu).T[None], (lam.size,) + mu.T.shape))[..., :N]
+    # x_{t+1} = lam x_t + mu_t from x_0 = 0 by a log-depth prefix scan with a constant pole:
+    # the composed map over d steps multiplies by lam^d, a scalar per branch
+    acc = np.repeat(mu.T[None], lam.size, axis=0)  # (n, m, N): after the scan, x_1 ... x_N
+    power, d = lam[:, None, None].copy(), 1
+    while d < mu.shape[0]:
+        acc[..., d:] += power * acc[..., :-d]
+        power, d = power * power, 2 * d
+    return np.concatenate([np.zeros(acc.shape[:-1] + (1,)), acc[..., :-1]], axis=-1)
 
 
 def fit_standard_form(

@@ -248,3 +248,14 @@ def test_time_split_and_leave_one_temperature_out_on_a_known_cell():
     assert [r.file for r in loto] == ["step_25C.csv"] and loto[0].heldout_rms_mv < 5.0
     with pytest.raises(LpvjaxError, match="fraction"):
         time_split(c, 1.5)
+
+
+def test_branch_filter_matches_the_sequential_recursion(rng):
+    from lpvjax.physical import branch_filter
+
+    mu, lam = rng.normal(size=(3001, 4)), np.array([0.3, 0.97, 0.99995])
+    x, ref = np.zeros((3, 4)), np.zeros((3, 4, 3001))
+    for t in range(3001):  # the oracle: x_0 = 0, x_{t+1} = lam x_t + mu_t
+        ref[..., t] = x
+        x = lam[:, None] * x + mu[t]
+    np.testing.assert_allclose(branch_filter(mu, lam), ref, rtol=0, atol=1e-11 * np.abs(ref).max())
