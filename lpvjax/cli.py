@@ -695,18 +695,16 @@ def cmd_demo(args) -> int:
     out = check_output_folder(args.output)
     stages: list[tuple[str, float]] = []
     t_start = t0 = time.perf_counter()
-    twin: dict = {}
-    if not args.no_diagnosis:  # the discrepancy stage runs on the second core, beside the main stages
-        import threading
+    twin = None
+    if not args.no_diagnosis:
+        # the discrepancy stage runs on the second core, beside the main stages, in its own
+        # process: tracing and compiling are Python work, and two threads would share one GIL
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
 
-        def run_twin():
-            try:
-                twin["result"] = _demo_diagnosis(out, args.seed)
-            except Exception as e:  # noqa: BLE001 - reported after the main stages
-                twin["error"] = e
-
-        worker = threading.Thread(target=run_twin, daemon=True)
-        worker.start()
+        pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+        twin = pool.submit(_demo_diagnosis, out, args.seed)
+        pool.shutdown(wait=False)
     folder = write_campaign(out / "campaign", seed=args.seed)
     campaign = load_campaign(folder)
     stages.append(("generate + load synthetic A123-like campaign", time.perf_counter() - t0))
@@ -753,11 +751,8 @@ def cmd_demo(args) -> int:
     side: list[tuple[str, float]] = []
     if not args.no_diagnosis:
         t0 = time.perf_counter()
-        worker.join()
+        lines, side = twin.result()  # an error in the twin stage is raised here, after the main stages
         stages.append(("waiting for the discrepancy stage", time.perf_counter() - t0))
-        if "error" in twin:
-            raise twin["error"]
-        lines, side = twin["result"]
         print("\n" + "\n".join(lines))
     print("\nstage timings:")
     for name, sec in stages:

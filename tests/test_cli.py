@@ -231,3 +231,15 @@ def test_demo_end_to_end(tmp_path, capsys):
     for name in ("model_subspace.json", "model_refined.json"):
         assert json.loads((out / name).read_text())["metadata"]["kind"] in ("subspace", "refined")
     assert len(list((out / "figures").glob("*.png"))) == 7
+
+
+@pytest.mark.slow
+def test_demo_twin_diagnosis_runs_in_its_own_process(tmp_path, capsys):
+    """The discrepancy stage runs in a spawned process beside the main stages; its report and files come back."""
+    out = tmp_path / "demo"
+    assert main(["demo", "-o", str(out), "--order", "2", "--max-steps", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert "named: hysteresis" in printed and "(in parallel, second core)" in printed
+    meta = json.loads((out / "model_repaired.json").read_text())["metadata"]
+    assert meta["effects_added"] == ["hysteresis"]
+    assert (out / "figures" / "discrepancy_report.png").is_file()
