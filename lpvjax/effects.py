@@ -146,6 +146,9 @@ class Effect(eqx.Module):
     name: eqx.AbstractClassVar[str]
     stage: eqx.AbstractClassVar[int]
     summary: eqx.AbstractClassVar[str]
+    #: Parameters that may also be given as one scalar for every temperature knot (a model file
+    #: written before they became per-temperature, or a value shared on purpose).
+    scalar_allowed: ClassVar[tuple[str, ...]] = ()
 
     @abc.abstractmethod
     def log_tau_shift(self, sig: Signals) -> Array | None:
@@ -296,29 +299,33 @@ class ButlerVolmer(Effect):
     ``b = R_gas T / (alpha F)``: the same as ``R0 i`` for small currents,
     less at large ones (``y`` gains ``f R0 i - b asinh(f R0 i / b)``).  ``R0``
     is the model's, at each sample's SoC, direction and temperature;
-    ``f = sigmoid(fraction_logit)``.  ``alpha`` (default 0.5, symmetric) is
-    fixed: with one free shape parameter ``f`` and ``alpha`` are not
+    ``f = sigmoid(fraction_logit)`` per temperature knot (the charge-transfer share of R0
+    changes with temperature), interpolated between knots like the model's weights; a
+    scalar ``fraction_logit`` is one ``f`` for every temperature.  ``alpha`` (default 0.5,
+    symmetric) is fixed: with one free shape parameter ``f`` and ``alpha`` are not
     separately identifiable from voltage.
     """
 
-    fraction_logit: Array
+    fraction_logit: Float[Array, " n_T"]
     alpha: float = eqx.field(static=True, default=0.5)
     name: ClassVar[str] = CURRENT_DEPENDENT_RESISTANCE
     stage: ClassVar[int] = 0
     summary: ClassVar[str] = "Butler-Volmer (asinh) charge-transfer resistance"
+    scalar_allowed: ClassVar[tuple[str, ...]] = ("fraction_logit",)
 
     def apply(self, y, sig, theta, ocv):
         f = jax.nn.sigmoid(self.fraction_logit)
+        f = sig.at_temperature(f) if f.ndim else f
         b = R_GAS * (sig.temperature_c + KELVIN) / (self.alpha * FARADAY)
         u = f * _r0_t(sig, theta) * sig.current
         return y + u - b * jnp.arcsinh(u / b)
 
     def physical(self):
-        return {"fraction_of_r0": float(jax.nn.sigmoid(self.fraction_logit)), "alpha": self.alpha}
+        return {"fraction_of_r0": _list(jax.nn.sigmoid(self.fraction_logit)), "alpha": self.alpha}
 
     @classmethod
     def starts(cls, model):
-        return (cls(jnp.asarray(0.0)),)
+        return (cls(_per_temperature(model, 0.0)),)
 
     def log_tau_shift(self, sig):
         return None  # acts through apply only

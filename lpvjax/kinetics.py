@@ -10,16 +10,16 @@ resistance ``R0`` follows ``b asinh(f R0 i / b)``, ``b = R_gas T / (alpha F)``.
 For a given ``f`` and known ``R0(z, dir)`` that drop is ``R0`` times an
 effective current (:func:`effective_current`)
 
-    ``i_eff = (1 - f) i + b / (f R0) asinh(f R0 i / b)``,
+    ``i_eff = (1 - f) i + (b / R0) asinh(f R0 i / b)``,
 
 so the standard-form fit of :func:`lpvjax.physical.fit_standard_form` stays a
 linear least squares in ``B`` and ``D`` with ``i_eff`` in place of ``i`` in the
 feed-through alone.  ``R0`` is what that fit returns; a few fixed-point passes
-make the two agree.  ``f`` is one number for all temperatures, as in the effect
-(``b`` carries the temperature), and is chosen on a grid by the summed squared
-error of every temperature's fit tests.  It is kept only where it passes the
-Bayesian information criterion against ``f = 0`` (the plain LPV model) and
-lowers the fit RMS by at least :data:`MIN_GAIN`; otherwise the plain model stands
+make the two agree.  ``f`` is chosen per temperature on a grid, by the squared
+error of that temperature's fit tests (the charge-transfer share of R0 changes
+with temperature), and the fractions are kept only where, together, they pass
+the Bayesian information criterion against ``f = 0`` (the plain LPV model) and
+lower the fit RMS by at least :data:`MIN_GAIN`; otherwise the plain model stands
 and the report says why.  Data from an equivalent circuit linear in current
 therefore keep the plain model.
 """
@@ -120,11 +120,6 @@ def rms_mv(data: Sequence[Prepared], model: IsothermalModel, fraction: float) ->
     return np.array(out)
 
 
-def fraction_logit(fraction: float) -> float:
-    """``logit(f)``, the parameter of :class:`lpvjax.effects.ButlerVolmer`."""
-    return float(np.log(fraction / (1.0 - fraction)))
-
-
 @dataclasses.dataclass(frozen=True)
 class IsothermalKinetics:
     """The standard-form refit at one temperature for one fraction ``f``.
@@ -170,56 +165,82 @@ def _with_bd(model: IsothermalModel, B: np.ndarray, D: np.ndarray) -> Isothermal
 
 @dataclasses.dataclass(frozen=True)
 class KineticsFit:
-    """The campaign's choice of the Butler-Volmer fraction (:func:`identify_kinetics`).
+    """The campaign's choice of Butler-Volmer fractions (:func:`identify_kinetics`).
 
     Attributes:
-        fraction: the fraction ``f`` of R0 kept (0: the plain LPV model stands).
-        models: the isothermal models for that choice, by temperature (degC).
-        rms_mv: fit RMS (mV, all fit tests, initial states free) of each fraction tried,
-            ``{f: rms}``, 0 included.
-        bic_gain: ``N ln(SSE_0 / SSE_f) - ln N`` of the best fraction (> 0 passes).
-        report: one line that says what was chosen and why.
+        fractions: the fraction ``f`` of R0 at each temperature (degC); all 0 when the plain
+            LPV model stands.
+        models: the isothermal models for that choice, by temperature.
+        rms_mv: fit RMS (mV, initial states free) of each fraction tried, ``{T: {f: rms}}``,
+            0 included.
+        bic_gain: ``N ln(SSE_0 / SSE_f) - k ln N`` of the best fractions (``k`` of them, one per
+            temperature that has one; > 0 passes).
+        report: what was chosen and why, in one line.
     """
 
-    fraction: float
+    fractions: dict[float, float]
     models: dict[float, IsothermalModel]
-    rms_mv: dict[float, float]
+    rms_mv: dict[float, dict[float, float]]
     bic_gain: float
     report: str
+
+    @property
+    def kept(self) -> bool:
+        """Whether any temperature keeps a Butler-Volmer part."""
+        return any(f > 0 for f in self.fractions.values())
 
 
 def identify_kinetics(data: Mapping[float, Sequence[Prepared]], models: Mapping[float, IsothermalModel],
                       fractions: Sequence[float] = FRACTIONS, min_gain: float = MIN_GAIN) -> KineticsFit:
-    """Choose the Butler-Volmer fraction of R0 shared by every temperature, on the fit tests.
+    """Choose the Butler-Volmer fraction of R0 at every temperature, on the fit tests.
 
     ``data[T]`` are the prepared fit tests of temperature ``T`` and ``models[T]`` their plain
-    diagonal standard-form model.  Every fraction of ``fractions`` is fitted at every
-    temperature (:func:`fit_isothermal`); the one with the lowest summed squared error is kept
-    if it passes the BIC against the plain model and lowers the fit RMS by at least
-    ``min_gain`` (relative).
+    diagonal standard-form model.  At each temperature the fractions of ``fractions`` are
+    fitted (:func:`fit_isothermal`) in increasing order until the squared error rises (it is
+    unimodal in ``f``: a plain equivalent circuit stops at the first); the lowest is that
+    temperature's choice.  The choices are kept if, together, they pass the BIC against the
+    plain model and lower the fit RMS over all temperatures by at least ``min_gain``
+    (relative).
     """
     temps = sorted(models)
-    n = sum(p.y.size for T in temps for p in data[T])
-    cache = {T: [_Test.of(p, models[T]) for p in data[T]] for T in temps}
-    plain = {T: _fit(models[T], cache[T], 0.0) for T in temps}
-    sse = {0.0: sum(f.sse for f in plain.values())}
-    fits = {0.0: plain}
-    for f in sorted(fractions):  # upward from f = 0 while the error falls (it is unimodal in f)
-        fits[f] = {T: _fit(models[T], cache[T], f) for T in temps}
-        sse[f] = sum(x.sse for x in fits[f].values())
-        if sse[f] > min(sse.values()):
-            break
-    rms = {f: 1e3 * float(np.sqrt(max(s, 0.0) / n)) for f, s in sse.items()}
-    best = min((f for f in sse if f > 0), key=lambda f: sse[f])
-    bic = float(n * np.log(max(sse[0.0], 1e-300) / max(sse[best], 1e-300)) - np.log(n))
-    gain = 1.0 - rms[best] / rms[0.0] if rms[0.0] > 0 else 0.0
-    keep = bic > 0.0 and gain >= min_gain
-    what = (f"Butler-Volmer series resistance: best fraction tried {best:g} of R0 (fit RMS {rms[0.0]:.3g} -> "
-            f"{rms[best]:.3g} mV over {len(temps)} temperature(s), BIC gain {bic:.3g})")
+    count = {T: sum(p.y.size for p in data[T]) for T in temps}
+    n = sum(count.values())
+    best_f, best_fit, plain, rms = {}, {}, {}, {}
+    for T in temps:
+        cache = [_Test.of(p, models[T]) for p in data[T]]
+        plain[T] = _fit(models[T], cache, 0.0)
+        tried = {0.0: plain[T]}
+        for f in sorted(fractions):  # upward from f = 0 while the error falls (it is unimodal in f)
+            tried[f] = _fit(models[T], cache, f)
+            if tried[f].sse > min(x.sse for x in tried.values() if x is not tried[f]):
+                break
+        best_f[T] = min(tried, key=lambda f: tried[f].sse)
+        best_fit[T] = tried[best_f[T]]
+        rms[T] = {f: 1e3 * float(np.sqrt(max(x.sse, 0.0) / count[T])) for f, x in tried.items()}
+    sse0 = sum(plain[T].sse for T in temps)
+    sse1 = sum(best_fit[T].sse for T in temps)
+    k = sum(1 for T in temps if best_f[T] > 0)
+    rms0, rms1 = (1e3 * float(np.sqrt(max(x, 0.0) / n)) for x in (sse0, sse1))
+    bic = float(n * np.log(max(sse0, 1e-300) / max(sse1, 1e-300)) - max(k, 1) * np.log(n))
+    gain = 1.0 - rms1 / rms0 if rms0 > 0 else 0.0
+    keep = k > 0 and bic > 0.0 and gain >= min_gain
+    at = ", ".join(f"{best_f[T]:g} at {T:g} degC" for T in temps)
+    what = (f"Butler-Volmer series resistance: best fractions of R0 {at} (fit RMS {rms0:.3g} -> {rms1:.3g} mV "
+            f"over {len(temps)} temperature(s), BIC gain {bic:.3g})")
     if keep:
         report = f"{what}; kept (the over-voltage grows less than linearly with current)"
-    else:
-        why = "fails the BIC" if bic <= 0 else f"gains under {100 * min_gain:g} %"
-        report = f"{what}; not kept: it {why}, the model stays linear in current"
-    chosen = best if keep else 0.0
-    return KineticsFit(chosen, {T: fits[chosen][T].model for T in temps}, rms, bic, report)
+        return KineticsFit(best_f, {T: best_fit[T].model for T in temps}, rms, bic, report)
+    why = "fails the BIC" if bic <= 0 else f"gains under {100 * min_gain:g} %"
+    report = f"{what}; not kept: it {why}, the model stays linear in current"
+    return KineticsFit({T: 0.0 for T in temps}, {T: plain[T].model for T in temps}, rms, bic, report)
+
+
+def effect_parameters(fractions: Mapping[float, float], temperatures_c: Sequence[float]) -> np.ndarray:
+    """:class:`lpvjax.effects.ButlerVolmer`'s ``fraction_logit`` (n_T,) on the model's temperature grid.
+
+    A temperature without a Butler-Volmer part gets ``f = 1e-9`` (logit -20.7): nothing, in
+    practice, and still a finite parameter for the refinement.
+    """
+    f = np.array([fractions[float(T)] for T in temperatures_c], np.float64)
+    f = np.clip(f, 1e-9, 1.0 - 1e-9)
+    return np.log(f / (1.0 - f))

@@ -13,6 +13,7 @@ from collections import Counter
 from collections.abc import Callable, Sequence
 
 import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 
 from .campaign import Campaign
@@ -21,7 +22,7 @@ from .data import Test
 from .errors import DataError, FitError, LpvjaxError
 from .effects import ButlerVolmer, ExtendedModel
 from .isothermal import IdentifyOptions, IsothermalResult, identify_isothermal, prepare
-from .kinetics import fraction_logit, identify_kinetics, rms_mv
+from .kinetics import effect_parameters, identify_kinetics, rms_mv
 from .model import LPVModel, check_temperatures, from_isothermal
 from .ocv import OCVTable
 from .scheduling import validate_knots
@@ -123,8 +124,8 @@ def fit_campaign(
     model stable, with positive resistances at every SoC node).  ``trim_knee`` cuts each
     fit test's end-of-discharge knee (:mod:`lpvjax.trim`) before the knots are placed;
     the trims are in ``CampaignFit.knees``.  ``kinetics`` (default on) searches, with the
-    time constants fixed, for a Butler-Volmer part of the series resistance shared by all
-    temperatures (:func:`lpvjax.kinetics.identify_kinetics`) and keeps it only where the fit
+    time constants fixed, for a Butler-Volmer part of the series resistance at each
+    temperature (:func:`lpvjax.kinetics.identify_kinetics`) and keeps it only where the fit
     tests show it (BIC, and at least 1 % lower fit RMS); ``False`` keeps the model linear in
     current.  The search refits the physical standard form, so with ``physical=False``
     (the plain subspace result) it is skipped and ``CampaignFit.kinetics`` says so.
@@ -196,7 +197,7 @@ def fit_campaign(
             common -= 1
     else:
         common = order
-    kin_report, fraction = "", 0.0
+    kin_report, fractions = "", None
     if kinetics and not opt.physical:
         kin_report = ("Butler-Volmer series resistance: not searched with physical=False (the plain subspace "
                       "result is kept as identified); the model stays linear in current")
@@ -211,11 +212,11 @@ def fit_campaign(
             kin_report = (f"Butler-Volmer series resistance: the search failed ({type(e).__name__}: "
                           f"{str(e)[:200]}); the model stays linear in current")
         else:
-            kin_report, fraction = kin.report, kin.fraction
+            kin_report, fractions = kin.report, (kin.fractions if kin.kept else None)
         say(kin_report)
-        if kin is not None and fraction > 0:
+        if fractions is not None:
             results = {t: eqx.tree_at(lambda r: (r.model, r.rms_mv), results[t],
-                                      (kin.models[t], rms_mv(data[t], kin.models[t], fraction))) for t in temps}
+                                      (kin.models[t], rms_mv(data[t], kin.models[t], fractions[t]))) for t in temps}
     iso, coverage = _on_campaign_knots([results[t] for t in temps], [used[t] for t in temps], knots,
                                        [covered[t] for t in temps])
     for c in coverage:
@@ -223,8 +224,9 @@ def fit_campaign(
             say(c.describe())
     model = from_isothermal([r.model for r in iso])
     check_temperature_labels(model, campaign)
-    if fraction > 0:
-        model = ExtendedModel(model, (ButlerVolmer(np.asarray(fraction_logit(fraction))),))
+    if fractions is not None:
+        logits = effect_parameters(fractions, np.asarray(model.temperatures_c))
+        model = ExtendedModel(model, (ButlerVolmer(jnp.asarray(logits)),))
     return CampaignFit(model, iso, int(common), votes, knees, coverage, kin_report)
 
 

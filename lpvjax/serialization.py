@@ -136,6 +136,8 @@ def _load_effects(path: Path, entries, model: LPVModel):
             raise ModelFileError(f"{path}: model.effects[{k}] ({name}) cannot be built: {str(e)[:120]}") from None
         ref = cls.starts(model)[0]
         for f in fields:
+            if f.name in cls.scalar_allowed and np.shape(getattr(eff, f.name)) == ():
+                continue  # one value for every temperature knot
             if not f.metadata.get("static") and np.shape(getattr(eff, f.name)) != np.shape(getattr(ref, f.name)):
                 raise ModelFileError(
                     f"{path}: model.effects[{k}] ({name}).{f.name} has shape {np.shape(getattr(eff, f.name))}, "

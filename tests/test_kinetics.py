@@ -45,8 +45,9 @@ def test_hidden_butler_volmer_is_found_and_simulates_as_fitted():
     fit = _fit(c)
     assert isinstance(fit.model, ExtendedModel), fit.kinetics
     assert fit.model.effect_names == ("current_dependent_resistance",)
-    f = fit.model.effects[0].physical()["fraction_of_r0"]
-    assert 0.5 - 1e-9 <= f <= 0.7 + 1e-9, fit.kinetics  # the grid points around the truth, 0.6
+    f = fit.model.effects[0].physical()["fraction_of_r0"]  # per temperature knot
+    assert len(f) == len(TEMPS), f
+    assert all(0.5 - 1e-9 <= x <= 0.7 + 1e-9 for x in f), fit.kinetics  # the grid points around the truth, 0.6
     assert "kept" in fit.kinetics and "not kept" not in fit.kinetics
     scores = validate_campaign(fit.model, c)
     # what the search fitted is what the simulator (the refinement's response) computes
@@ -93,3 +94,29 @@ def test_host_design_and_mu_match_the_scheduling_input(rng):
     z, i, knots = rng.uniform(0.0, 1.0, 50), rng.normal(0.0, 3.0, 50), np.array([0.2, 0.5, 0.8])
     np.testing.assert_allclose(_design(z, knots), np.asarray(spline_design(z, knots)), rtol=0, atol=0)
     np.testing.assert_allclose(_mu(_design(z, knots), i), np.asarray(scheduling_input(i, z, knots)), rtol=0, atol=1e-15)
+
+
+def test_per_temperature_fractions_round_trip_and_a_scalar_file_still_loads(tmp_path):
+    import json
+
+    import jax.numpy as jnp
+
+    from lpvjax.effects import ButlerVolmer
+    from lpvjax.serialization import load_model, save_model
+
+    fit = _fit(_campaign(0.6))
+    path = save_model(fit.model, tmp_path / "m.json")
+    back, _ = load_model(path)
+    np.testing.assert_array_equal(np.asarray(back.effects[0].fraction_logit), np.asarray(fit.model.effects[0].fraction_logit))
+    # a file from before the fraction was per temperature: one value for every temperature
+    body = json.loads(path.read_text())
+    body["model"]["effects"][0]["parameters"]["fraction_logit"] = 0.4
+    (tmp_path / "old.json").write_text(json.dumps(body))
+    old, _ = load_model(tmp_path / "old.json")
+    same = ExtendedModel(fit.model.base, (ButlerVolmer(jnp.full(len(TEMPS), 0.4)),))
+    test = _campaign(0.6).select(role="validate")[0]
+    ocv = _campaign(0.6).ocv
+    from lpvjax.simulate import simulate
+
+    np.testing.assert_allclose(np.asarray(simulate(old, test, ocv).voltage_v), np.asarray(simulate(same, test, ocv).voltage_v),
+                               rtol=0, atol=1e-12)
