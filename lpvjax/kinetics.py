@@ -83,6 +83,11 @@ def _r0(model: IsothermalModel, design: np.ndarray, current: np.ndarray) -> np.n
     return np.where(current < 0.0, -(design @ d[:s1]), -(design @ d[s1:]))
 
 
+def _effective_mu(model: IsothermalModel, design: np.ndarray, current: np.ndarray, fraction: float) -> np.ndarray:
+    r0 = np.maximum(_r0(model, design, current), 1e-9)
+    return _mu(design, effective_current(current, r0, fraction, model.temperature_c))
+
+
 @dataclasses.dataclass(frozen=True)
 class _Test:
     """What every refit of one prepared test reuses: its signals, spline design and branch filters."""
@@ -98,16 +103,10 @@ class _Test:
         return cls(p.mu, p.y, np.asarray(p.test.current_a, np.float64), _design(p.z, model.knots),
                    branch_filter(p.mu, np.real(np.diag(model.A))))
 
-    def feedthrough_input(self, model: IsothermalModel, fraction: float) -> np.ndarray:
-        r0 = np.maximum(_r0(model, self.design, self.current), 1e-9)
-        return _mu(self.design, effective_current(self.current, r0, fraction, model.temperature_c))
-
 
 def feedthrough_input(p: Prepared, model: IsothermalModel, fraction: float) -> np.ndarray:
     """The scheduling input of the feed-through (N, 2(s+1)): ``mu`` of the effective current of ``model``'s R0."""
-    i = np.asarray(p.test.current_a, np.float64)
-    design = _design(p.z, model.knots)
-    return _mu(design, effective_current(i, np.maximum(_r0(model, design, i), 1e-9), fraction, model.temperature_c))
+    return _effective_mu(model, _design(p.z, model.knots), np.asarray(p.test.current_a, np.float64), fraction)
 
 
 def rms_mv(data: Sequence[Prepared], model: IsothermalModel, fraction: float) -> np.ndarray:
@@ -151,16 +150,14 @@ def _fit(model: IsothermalModel, tests: Sequence[_Test], fraction: float, passes
     current = model  # the R0 inside the effective current: the last pass's
     fit = None
     for _ in range(passes if fraction > 0 else 1):
-        rows = [(t.mu, t.y, t.feedthrough_input(current, fraction), t.filt) for t in tests]
+        rows = [(t.mu, t.y, _effective_mu(current, t.design, t.current, fraction), t.filt) for t in tests]
         fit = fit_standard_form(rows, lam, knots)
-        current = _with_bd(model, fit.B, fit.D)
+        current = dataclasses.replace(model, B=fit.B, D=fit.D)
     assert fit is not None
+    if fraction > 0:  # the positivity bound's report is this fit's, not the linear one's
+        notes = tuple(n for n in model.notes if not n.startswith("positive resistances:"))
+        current = dataclasses.replace(current, notes=notes + tuple(f"positive resistances: {x}" for x in fit.moved))
     return IsothermalKinetics(current, fit.sse, fit.moved)
-
-
-def _with_bd(model: IsothermalModel, B: np.ndarray, D: np.ndarray) -> IsothermalModel:
-    return IsothermalModel(model.temperature_c, model.dt_s, model.knots, model.A, B, model.C, D, model.form,
-                           model.singular_values, model.notes, model.soc_range)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -120,3 +120,24 @@ def test_per_temperature_fractions_round_trip_and_a_scalar_file_still_loads(tmp_
 
     np.testing.assert_allclose(np.asarray(simulate(old, test, ocv).voltage_v), np.asarray(simulate(same, test, ocv).voltage_v),
                                rtol=0, atol=1e-12)
+
+
+def test_the_kept_models_notes_report_their_own_positivity_bound():
+    from lpvjax.data import make_test
+    from lpvjax.isothermal import IsothermalModel, Prepared
+    from lpvjax.kinetics import fit_isothermal
+    from lpvjax.scheduling import scheduling_input
+
+    m = IsothermalModel(25.0, 1.0, np.array([0.5]), np.diag([0.9]), np.zeros((1, 4)), -np.ones((1, 1)),
+                        -np.full((1, 4), 0.02), "diagonal", np.ones(3), ("kept note", "positive resistances: old line"))
+    rng = np.random.default_rng(0)
+    i = np.repeat(rng.choice([-2.0, 0.0, 3.0], 300), 10)
+    t = make_test(np.arange(i.size, dtype=float), i, np.full(i.size, 3.3), temperature_c=25.0, initial_soc=0.8,
+                  capacity_ah=2.3)
+    z = np.linspace(0.8, 0.4, i.size)
+    y = -0.02 * i + 1e-4 * rng.normal(size=i.size)  # a pure series resistance: the branch's gains sit at the floor
+    k = fit_isothermal([Prepared(t, z, y, np.asarray(scheduling_input(i, z, m.knots)))], m, 0.5)
+    assert "kept note" in k.model.notes and "positive resistances: old line" not in k.model.notes
+    assert all(n.startswith("positive resistances: ") for n in k.model.notes[1:])
+    assert len(k.model.notes) == 1 + len(k.moved)
+    assert not np.array_equal(k.model.D, m.D)
