@@ -139,5 +139,5 @@ def test_the_kept_models_notes_report_their_own_positivity_bound():
     k = fit_isothermal([Prepared(t, z, y, np.asarray(scheduling_input(i, z, m.knots)))], m, 0.5)
     assert "kept note" in k.model.notes and "positive resistances: old line" not in k.model.notes
     assert all(n.startswith("positive resistances: ") for n in k.model.notes[1:])
-    assert len(k.model.notes) == 1 + len(k.moved)
+    assert k.moved and len(k.model.notes) == 1 + len(k.moved)
     assert not np.array_equal(k.model.D, m.D)
