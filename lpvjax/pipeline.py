@@ -198,25 +198,9 @@ def fit_campaign(
     else:
         common = order
     kin_report, fractions = "", None
-    if kinetics and not opt.physical:
-        kin_report = ("Butler-Volmer series resistance: not searched with physical=False (the plain subspace "
-                      "result is kept as identified); the model stays linear in current")
+    if kinetics:
+        results, fractions, kin_report = _with_kinetics(results, {t: select(t) for t in temps}, ocv, opt.physical)
         say(kin_report)
-    elif kinetics:
-        data = {t: [prepare(x, ocv, results[t].model.knots, results[t].model.dt_s) for x in select(t)] for t in temps}
-        try:
-            kin = identify_kinetics(data, {t: results[t].model for t in temps})
-        except (LpvjaxError, np.linalg.LinAlgError, FloatingPointError, ValueError) as e:
-            # the linear models stand: a search that cannot run must not cost the user the fit
-            kin = None
-            kin_report = (f"Butler-Volmer series resistance: the search failed ({type(e).__name__}: "
-                          f"{str(e)[:200]}); the model stays linear in current")
-        else:
-            kin_report, fractions = kin.report, (kin.fractions if kin.kept else None)
-        say(kin_report)
-        if fractions is not None:
-            results = {t: eqx.tree_at(lambda r: (r.model, r.rms_mv), results[t],
-                                      (kin.models[t], rms_mv(data[t], kin.models[t], fractions[t]))) for t in temps}
     iso, coverage = _on_campaign_knots([results[t] for t in temps], [used[t] for t in temps], knots,
                                        [covered[t] for t in temps])
     for c in coverage:
@@ -228,6 +212,30 @@ def fit_campaign(
         logits = effect_parameters(fractions, np.asarray(model.temperatures_c))
         model = ExtendedModel(model, (ButlerVolmer(jnp.asarray(logits)),))
     return CampaignFit(model, iso, int(common), votes, knees, coverage, kin_report)
+
+
+def _with_kinetics(
+    results: dict[float, IsothermalResult], tests: dict[float, tuple[Test, ...]], ocv: OCVTable, physical: bool,
+) -> tuple[dict[float, IsothermalResult], dict[float, float] | None, str]:
+    """The isothermal results with the Butler-Volmer search's models where it keeps them (:mod:`lpvjax.kinetics`).
+
+    Returns the results, the fractions by temperature (``None``: the plain models stand) and the report.
+    """
+    if not physical:
+        return results, None, ("Butler-Volmer series resistance: not searched with physical=False (the plain "
+                               "subspace result is kept as identified); the model stays linear in current")
+    data = {t: [prepare(x, ocv, r.model.knots, r.model.dt_s) for x in tests[t]] for t, r in results.items()}
+    try:
+        kin = identify_kinetics(data, {t: r.model for t, r in results.items()})
+    except (LpvjaxError, np.linalg.LinAlgError, FloatingPointError, ValueError) as e:
+        # the linear models stand: a search that cannot run must not cost the user the fit
+        return results, None, (f"Butler-Volmer series resistance: the search failed ({type(e).__name__}: "
+                               f"{str(e)[:200]}); the model stays linear in current")
+    if not kin.kept:
+        return results, None, kin.report
+    out = {t: eqx.tree_at(lambda x: (x.model, x.rms_mv), r, (kin.models[t], rms_mv(data[t], kin.models[t], kin.fractions[t])))
+           for t, r in results.items()}
+    return out, dict(kin.fractions), kin.report
 
 
 def _check_some_temperature_identifies(knots: np.ndarray, used: dict, covered: dict) -> None:
