@@ -228,6 +228,15 @@ def test_dfn_campaign_fits_with_defaults_and_models_are_physical(dfn_campaign):
     # the paper's M1 figures for real A123 data at 25-35 degC are 8-13 mV; a DFN cell is no harder
     assert by["step_30C.csv"] < 12.0 and by["step_10C.csv"] < 25.0
     assert by["pulse_30C.csv"] < 3 * by["step_30C.csv"]
+    # the DFN's charge-transfer over-voltage grows less than linearly with current: the default fit
+    # finds a Butler-Volmer part of R0 (lpvjax.kinetics), and the 2-3 C pulses, above every fit
+    # test's current, are predicted far better than by the model linear in current
+    assert isinstance(fit.model, lpvjax.ExtendedModel) and fit.model.effect_names == ("current_dependent_resistance",)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        linear = lpvjax.fit_campaign(c, kinetics=False)
+    lin = {s.file: s.rms_mv for s in lpvjax.validate_campaign(linear.model, c)}
+    assert by["pulse_30C.csv"] < 0.7 * lin["pulse_30C.csv"], (by, lin)
 
 
 def test_time_split_and_leave_one_temperature_out_on_a_known_cell():
