@@ -120,6 +120,9 @@ class Candidate:
         ablation_gain: how much worse the refitted model is without the effect (relative
             held-out RMS): the part of the gain the effect itself carries, not the refit of the
             rest.
+        implausible: why the fitted parameters are physically implausible
+            (:meth:`~lpvjax.effects.Effect.implausible`), or ``None``; an implausible candidate
+            is never significant.
     """
 
     name: str
@@ -139,12 +142,13 @@ class Candidate:
     refit_score: float = float("nan")
     refit_bic_gain: float = float("nan")
     ablation_gain: float = float("nan")
+    implausible: str | None = None
 
     def to_dict(self) -> dict:
         out = {k: getattr(self, k) for k in ("name", "score", "refit_score", "significant", "bic_gain",
                                               "refit_bic_gain", "ablation_gain", "n_parameters",
                                               "fit_rms_before_mv", "fit_rms_after_mv", "held_rms_before_mv",
-                                              "held_rms_after_mv", "skipped")}
+                                              "held_rms_after_mv", "skipped", "implausible")}
         out["parameters"] = self.parameters
         return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in out.items()}
 
@@ -336,9 +340,10 @@ def score_candidate(
     held0, held1 = _rms_mv(base_held), _rms_mv(after_held)
     score = 1.0 - (held1 / held0 if held else fit1 / fit0)
     score = score if np.isfinite(score) else -np.inf
-    significant = bool(bic > bic_margin and score >= min_improvement)
     added = ext.effects[-1]
+    why = added.implausible()
+    significant = bool(bic > bic_margin and score >= min_improvement and why is None)
     return Candidate(name=name, summary=cls.summary, score=float(score), significant=significant,
                      bic_gain=float(bic), n_parameters=int(k), fit_rms_before_mv=fit0, fit_rms_after_mv=fit1,
                      held_rms_before_mv=held0, held_rms_after_mv=held1,
-                     parameters=added.physical(), effect=added, model=ext)
+                     parameters=added.physical(), effect=added, model=ext, implausible=why)

@@ -129,11 +129,12 @@ class Diagnosis:
                          f"{c.fit_rms_before_mv:.3f} -> {c.fit_rms_after_mv:.3f}",
                          "-" if not np.isfinite(c.held_rms_before_mv)
                          else f"{c.held_rms_before_mv:.3f} -> {c.held_rms_after_mv:.3f}",
-                         "yes" if c.significant else "no"])
+                         "yes" if c.significant else ("no (implausible)" if c.implausible else "no")])
         widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
         for r in [head, ["-" * w for w in widths], *rows]:
             lines.append("  ".join(x.ljust(w) for x, w in zip(r, widths)))
         lines += [f"skipped {c.name}: {c.skipped}" for c in self.candidates if c.skipped]
+        lines += [f"implausible {c.name}: {c.implausible}" for c in self.candidates if c.implausible]
         lines.append("score: linearised refit (variable projection); refit: full joint refit of the contenders")
         lines.append(f"named: {self.best}")
         return "\n".join(lines)
@@ -246,10 +247,11 @@ def diagnose(
         ablated = _rms_mv(ablated_held if held else ablated_fit)
         own = 1.0 - r.rms_after_mv / ablated
         k = [x.name for x in scored].index(c.name)
+        why = next(e for e in r.model.effects if e.name == c.name).implausible()  # the refitted effect's
         scored[k] = dataclasses.replace(scored[k], refit_score=float(gain), refit_bic_gain=float(bic),
-                                        ablation_gain=float(own),
+                                        ablation_gain=float(own), implausible=why,
                                         significant=bool(gain >= min_improvement and bic > bic_margin
-                                                         and own >= min_improvement))
+                                                         and own >= min_improvement and why is None))
     confirmed = sorted((c for c in scored if c.significant), key=lambda c: -c.refit_score)
     best = confirmed[0].name if confirmed else "none"
     repairs.sort(key=lambda r: r.rms_after_mv)

@@ -175,6 +175,12 @@ class Effect(eqx.Module):
         """Why these tests cannot identify this effect (a sentence saying what to add), or ``None``."""
         return None
 
+    def implausible(self) -> str | None:
+        """Why these fitted parameters are physically implausible (a sentence saying what to
+        check), or ``None``.  The discrepancy workflow names no effect whose fit is implausible:
+        such a fit absorbs model error instead of explaining it."""
+        return None
+
     @property
     def n_parameters(self) -> int:
         """Number of scalar parameters (the size of every array leaf)."""
@@ -431,6 +437,11 @@ class SelfHeating(Effect):
         return None  # acts through apply only
 
 
+#: Largest capacity error that :class:`SocDrift` may fit and still be named (fraction): a
+#: cycler's coulomb count and a measured capacity agree far better than this.
+MAX_CAPACITY_ERROR = 0.10
+
+
 class SocDrift(Effect):
     """SoC drift of coulomb counting: a current-sensor offset and a capacity error.
 
@@ -465,6 +476,14 @@ class SocDrift(Effect):
 
     def physical(self):
         return {"current_offset_a": 0.01 * float(self.offset_10ma), "capacity_error": 0.01 * float(self.capacity_error_pct)}
+
+    def implausible(self):
+        err = 0.01 * float(self.capacity_error_pct)
+        if abs(err) > MAX_CAPACITY_ERROR:
+            return (f"a capacity error of {100 * err:+.1f} % (beyond +-{100 * MAX_CAPACITY_ERROR:g} %): either the "
+                    "campaign's capacity_ah is wrong (measure it, e.g. with a C/20 discharge) or the drift absorbs "
+                    "model error")
+        return None
 
     @classmethod
     def starts(cls, model):

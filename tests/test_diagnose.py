@@ -158,3 +158,29 @@ def test_too_little_data_to_score():
         diagnose(model, [tiny], c.ocv, candidates=["hysteresis"])
     with pytest.raises(DiagnoseError, match="no fit tests"):
         diagnose(model, [t for t in _tests(c) if t.role == "validate"], c.ocv)
+
+
+def test_soc_drift_with_an_implausible_capacity_error_is_reported_not_named():
+    from lpvjax.effects import MAX_CAPACITY_ERROR, SocDrift
+
+    import jax.numpy as jnp
+
+    assert SocDrift(jnp.asarray(0.0), jnp.asarray(100 * MAX_CAPACITY_ERROR - 1.0)).implausible() is None
+    why = SocDrift(jnp.asarray(0.0), jnp.asarray(-25.0)).implausible()
+    assert why is not None and "-25.0 %" in why and "capacity_ah" in why
+
+
+@pytest.mark.slow
+def test_an_implausible_fit_is_reported_not_named(monkeypatch):
+    """On the campaign that hides a sensor offset, soc_drift is named (see above); with its fit
+    declared implausible it must be reported and not named, in the linearised and the refit stage."""
+    from lpvjax.effects import SocDrift
+
+    c, model = _plain("soc_drift")
+    monkeypatch.setattr(SocDrift, "implausible", lambda self: "declared implausible by the test")
+    d = diagnose(model, _tests(c), c.ocv)
+    cand = d.candidate("soc_drift")
+    assert cand.implausible == "declared implausible by the test" and not cand.significant
+    assert d.best != "soc_drift", d.format()
+    assert "no (implausible)" in d.format() and "implausible soc_drift: declared implausible" in d.format()
+    assert d.candidate("soc_drift").to_dict()["implausible"] == "declared implausible by the test"
