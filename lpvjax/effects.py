@@ -366,6 +366,11 @@ class SlowBranch(Effect):
         return None  # acts through apply only
 
 
+#: Largest change of the time constants across SoC that :class:`SocTimeConstants` may fit and still
+#: be named (either way).
+MAX_TAU_FACTOR = 10.0
+
+
 class SocTimeConstants(Effect):
     """SoC-dependent time constants: every branch's ``tau`` times ``exp(g(z) - g(pin_soc))``.
 
@@ -386,6 +391,14 @@ class SocTimeConstants(Effect):
     def physical(self):
         g = np.asarray(self.log_factor)
         return {"tau_factor_at_nodes": np.exp(g - np.asarray(self.pin) @ g).tolist()}
+
+    def implausible(self):
+        f = np.asarray(self.physical()["tau_factor_at_nodes"])
+        worst = float(f[np.argmax(np.abs(np.log(f)))])
+        if not MAX_TAU_FACTOR ** -1 <= worst <= MAX_TAU_FACTOR:
+            return (f"the time constants change {worst:.3g}x across SoC (beyond {MAX_TAU_FACTOR:g}x either way): "
+                    "the factor absorbs model error rather than a diffusion time constant that changes with SoC")
+        return None
 
     @classmethod
     def starts(cls, model):

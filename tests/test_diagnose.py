@@ -184,3 +184,16 @@ def test_an_implausible_fit_is_reported_not_named(monkeypatch):
     assert d.best != "soc_drift", d.format()
     assert "no (implausible)" in d.format() and "implausible soc_drift: declared implausible" in d.format()
     assert d.candidate("soc_drift").to_dict()["implausible"] == "declared implausible by the test"
+
+
+def test_soc_time_constants_beyond_tenfold_are_implausible():
+    import jax.numpy as jnp
+    import numpy as np
+
+    from lpvjax.effects import MAX_TAU_FACTOR, SocTimeConstants
+
+    pin = (0.0, 1.0, 0.0)  # the factor is 1 at the second node
+    assert SocTimeConstants(jnp.log(jnp.asarray([2.0, 1.0, 0.2])), pin).implausible() is None
+    why = SocTimeConstants(jnp.asarray([np.log(1.5), 0.0, np.log(4 * MAX_TAU_FACTOR)]), pin).implausible()
+    assert why is not None and "40x" in why
+    assert "0.05x" in SocTimeConstants(jnp.asarray([np.log(0.05), 0.0, 0.0]), pin).implausible()
