@@ -33,7 +33,7 @@ import numpy as np
 
 from ._constants import FARADAY, KELVIN, R_GAS
 from ._lti import lti_outputs
-from .isothermal import DIRECTIONS, IsothermalModel, Prepared
+from .isothermal import IsothermalModel, Prepared
 from .physical import branch_filter, fit_standard_form
 
 #: Fractions ``f`` of R0 tried (a grid: the summed error is cheap to evaluate, and smooth in f).
@@ -72,12 +72,9 @@ def _mu(design: np.ndarray, current: np.ndarray) -> np.ndarray:
     return np.concatenate([design * np.minimum(current, 0.0)[:, None], design * np.maximum(current, 0.0)[:, None]], 1)
 
 
-def series_resistance(model: IsothermalModel, current_a: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """``R0`` (ohm) of ``model`` at each sample's SoC ``z`` and current direction (discharge at zero)."""
-    return _r0(model, _design(z, model.knots), np.asarray(current_a, np.float64))
-
-
 def _r0(model: IsothermalModel, design: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """``R0`` (ohm) of ``model`` at each sample, from its spline design rows and current direction
+    (discharge at zero current)."""
     s1 = design.shape[1]
     d = np.asarray(model.D, np.float64)[0]
     return np.where(current < 0.0, -(design @ d[:s1]), -(design @ d[s1:]))
@@ -150,8 +147,8 @@ def _fit(model: IsothermalModel, tests: Sequence[_Test], fraction: float, passes
     current = model  # the R0 inside the effective current: the last pass's
     fit = None
     for _ in range(passes if fraction > 0 else 1):
-        rows = [(t.mu, t.y, _effective_mu(current, t.design, t.current, fraction), t.filt) for t in tests]
-        fit = fit_standard_form(rows, lam, knots)
+        fit = fit_standard_form([(t.mu, t.y) for t in tests], lam, knots, filters=[t.filt for t in tests],
+                                feedthrough=[_effective_mu(current, t.design, t.current, fraction) for t in tests])
         current = dataclasses.replace(model, B=fit.B, D=fit.D)
     assert fit is not None
     if fraction > 0:  # the positivity bound's report is this fit's, not the linear one's

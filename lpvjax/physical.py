@@ -134,10 +134,12 @@ def branch_filter(mu: np.ndarray, lam: np.ndarray) -> np.ndarray:
 
 
 def fit_standard_form(
-    data: Sequence[tuple[np.ndarray, ...]],
+    data: Sequence[tuple[np.ndarray, np.ndarray]],
     lam: np.ndarray,
     knots: np.ndarray,
     *,
+    feedthrough: Sequence[np.ndarray] | None = None,
+    filters: Sequence[np.ndarray] | None = None,
     floor_fraction: float | None = FLOOR_FRACTION,
     smooth: float | None = SMOOTH,
     node_names: Sequence[str] | None = None,
@@ -145,11 +147,11 @@ def fit_standard_form(
     """``B``, ``D``, ``x0`` of ``x+ = diag(lam) x + B mu``, ``y = -sum(x) + D mu`` with positive resistances.
 
     ``data`` is one ``(mu (N, 2(s+1)), y (N,))`` pair per test (scheduling
-    input and over-voltage in V), or ``(mu, y, mu_d)`` whose ``mu_d`` is the
-    scheduling input of the feed-through alone (the series resistance then multiplies
-    an effective current, e.g. :func:`lpvjax.kinetics.effective_current`), or
-    ``(mu, y, mu_d, filt)`` with ``filt = branch_filter(mu, lam)`` computed once (a caller
-    that refits the same tests many times).  Minimises the open-loop squared error of
+    input and over-voltage in V).  ``feedthrough``, one per test, is the scheduling input
+    of the feed-through alone (default each test's ``mu``; the series resistance then
+    multiplies an effective current, e.g. :func:`lpvjax.kinetics.effective_current`);
+    ``filters``, one per test, are ``branch_filter(mu, lam)`` computed once by a caller that
+    refits the same tests many times.  Minimises the open-loop squared error of
     all tests (one free initial state each) subject to ``R_k(node) =
     b_k(node) / (1 - lam_k) >= floor`` and ``R0(node) = -D(node) >= floor``
     at every SoC node and direction, with ``floor = floor_fraction`` times the
@@ -170,11 +172,11 @@ def fit_standard_form(
     r = np.zeros(p)
     yy = 0.0
     schur = []  # per test (G_px, G_xx^+, h_x): the initial state follows from the gains
-    for mu, y, *rest in data:
-        mu_d = rest[0] if rest else mu
+    for e, (mu, y) in enumerate(data):
+        mu_d = mu if feedthrough is None else feedthrough[e]
         N = y.size
         # regressors: column (k, j) = -filter_lam_k(mu_j), then D columns mu_j
-        filt = rest[1] if len(rest) > 1 else branch_filter(mu, lam)
+        filt = branch_filter(mu, lam) if filters is None else filters[e]
         phi = np.concatenate([-filt.reshape(n * m, N).T, mu_d], axis=1) @ tmat  # (N, p), node-value basis
         xcol = -(lam[None, :] ** np.arange(N)[:, None])  # x0 response (N, n)
         g_pp, g_px, g_xx = phi.T @ phi, phi.T @ xcol, xcol.T @ xcol

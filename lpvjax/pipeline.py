@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .campaign import Campaign
-from .coverage import KNOT_MARGIN, REST_C_RATE, Coverage, excited_range, expand_knots, identifiable_knots, tie_uncovered
+from .coverage import KNOT_MARGIN, Coverage, excited_range, expand_knots, identifiable_knots, tie_uncovered
 from .data import Test
 from .errors import DataError, FitError, LpvjaxError
 from .effects import ButlerVolmer, ExtendedModel

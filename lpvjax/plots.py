@@ -36,7 +36,7 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import LogFormatter
 
 from ._io import atomic_open
-from .effects import ExtendedModel
+from .effects import ExtendedModel, split_model
 from .errors import LpvjaxError
 from .isothermal import (
     DIRECTIONS,
@@ -98,7 +98,7 @@ def _lpv_model(model, what: str) -> LPVModel:
         return from_isothermal([model])
     model = _held(model)
     if isinstance(model, ExtendedModel):
-        model = model.base
+        model, _ = split_model(model)
     if not isinstance(model, LPVModel):
         raise LpvjaxError(
             f"{what}: expected an LPVModel (or an IsothermalModel / fit result holding one), got "
