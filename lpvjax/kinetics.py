@@ -33,6 +33,7 @@ import numpy as np
 
 from ._constants import FARADAY, KELVIN, R_GAS
 from ._lti import lti_outputs
+from .errors import LpvjaxError
 from .isothermal import IsothermalModel, Prepared
 from .physical import branch_filter, fit_standard_form
 
@@ -52,12 +53,18 @@ def effective_current(current_a: np.ndarray, r0_ohm: np.ndarray, fraction: float
 
     ``current_a`` and ``r0_ohm`` are per sample (A, positive on discharge; ohm, > 0).
     """
+    _check_fraction(fraction, "effective_current: fraction")
     i = np.asarray(current_a, np.float64)
-    if fraction <= 0.0:
+    if fraction == 0.0:
         return i
     b = R_GAS * (temperature_c + KELVIN) / (alpha * FARADAY)
     g = fraction * np.asarray(r0_ohm, np.float64) / b  # 1/A
     return (1.0 - fraction) * i + fraction * np.arcsinh(g * i) / g
+
+
+def _check_fraction(f, what: str) -> None:
+    if not (isinstance(f, (int, float, np.floating)) and 0.0 <= float(f) < 1.0):
+        raise LpvjaxError(f"{what} = {f!r}: give a fraction of R0 in [0, 1) (0: no Butler-Volmer part).")
 
 
 def _design(z: np.ndarray, knots: np.ndarray) -> np.ndarray:
@@ -196,6 +203,16 @@ def identify_kinetics(data: Mapping[float, Sequence[Prepared]], models: Mapping[
     plain model and lower the fit RMS over all temperatures by at least ``min_gain``
     (relative).
     """
+    for f in fractions:
+        _check_fraction(f, "identify_kinetics: fractions contain")
+    if not (np.isfinite(min_gain) and min_gain >= 0.0):
+        raise LpvjaxError(f"identify_kinetics: min_gain = {min_gain!r}; give a relative fall of the fit RMS >= 0.")
+    missing = sorted(set(models) ^ set(data))
+    if missing or not models:
+        raise LpvjaxError(f"identify_kinetics: data and models must name the same temperatures (degC); "
+                          f"{'none given' if not models else f'these appear in only one: {missing}'}.")
+    if any(not data[T] for T in models):
+        raise LpvjaxError("identify_kinetics: every temperature needs at least one prepared fit test.")
     temps = sorted(models)
     count = {T: sum(p.y.size for p in data[T]) for T in temps}
     n = sum(count.values())

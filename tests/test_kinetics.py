@@ -141,3 +141,21 @@ def test_the_kept_models_notes_report_their_own_positivity_bound():
     assert all(n.startswith("positive resistances: ") for n in k.model.notes[1:])
     assert k.moved and len(k.model.notes) == 1 + len(k.moved)
     assert not np.array_equal(k.model.D, m.D)
+
+
+def test_bad_arguments_name_the_fix():
+    from lpvjax.errors import LpvjaxError
+    from lpvjax.kinetics import identify_kinetics
+
+    with pytest.raises(LpvjaxError, match=r"fraction = 1.0: give a fraction of R0 in \[0, 1\)"):
+        effective_current(np.ones(3), np.ones(3), 1.0, 25.0)
+    with pytest.raises(LpvjaxError, match="fraction = -0.1"):
+        effective_current(np.ones(3), np.ones(3), -0.1, 25.0)
+    with pytest.raises(LpvjaxError, match=r"fractions contain = 1.5"):
+        identify_kinetics({}, {}, fractions=(0.5, 1.5))
+    with pytest.raises(LpvjaxError, match="min_gain"):
+        identify_kinetics({}, {}, min_gain=-1.0)
+    with pytest.raises(LpvjaxError, match=r"these appear in only one: \[5.0, 25.0\]"):
+        identify_kinetics({25.0: []}, {5.0: None})
+    with pytest.raises(LpvjaxError, match="none given"):
+        identify_kinetics({}, {})
