@@ -14,10 +14,9 @@ Structure used (no Hankel, O(r^2 + r * chunk) memory, ``r = b d``):
    ``P0 = sum_s Z[s] Z[s]^T`` and ``P1 = sum_s Z[s] Z[s+1]^T`` (two dense ``r x r`` GEMMs per
    chunk of blocks, accumulated in a ``lax.fori_loop`` over chunks), then
    ``L_k = sum_{p<b-k} P0[p, p+k] + sum_{p>=b-k} P1[p, p+k-b]``.
-2. First block row ``G[0, k] = L_k - sum_{t>=j} w[t] w[t+k]^T`` (O(b^2) tail terms).
-3. ``G[p+1, q+1] = G[p, q] - w[p] w[q]^T + w[j+p] w[j+q]^T``: the whole Gram is the block
-   Toeplitz matrix of the first block row plus diagonal cumulative sums of the
-   ``(b-1) x (b-1)`` block matrix of head/tail outer products.
+2. With ``w`` zero outside the record, the windows ``t = -(b-1) .. N-1`` sum to the block
+   Toeplitz matrix of the ``L_k``; ``G`` is that matrix minus the ``b - 1`` windows before the
+   record and the ``b - 1`` past its end, two GEMMs with zero-padded edge Hankels.
 
 The record is fed in fixed-size *segments* (host slices, the last one zero padded) of fixed-size
 *chunks*.  Segment and chunk lengths depend only on ``b`` and the module constants below, never
@@ -152,6 +151,20 @@ def _lagged_products(p0, p1, b: int, d: int):
     return (t0 + t1).sum(axis=1)
 
 
+def _edge_hankel(edge, b: int, front: bool):
+    """``(b d, b - 1)`` block-Hankel of ``b - 1`` edge samples zero-padded to ``2 b - 2``.
+
+    ``front=True`` pads in front (the ``b - 1`` windows that start before sample 0), ``False``
+    behind (the ``b - 1`` windows that run past the last sample).  Block ``(p, c)`` is
+    ``padded[c + p]``.
+    """
+    d = edge.shape[1]
+    zeros = jnp.zeros((b - 1, d), edge.dtype)
+    padded = jnp.concatenate([zeros, edge] if front else [edge, zeros], axis=0)  # (2b - 2, d)
+    idx = np.arange(b)[:, None] + np.arange(b - 1)[None, :]  # (b, b - 1), at most 2b - 3
+    return padded[idx].transpose(0, 2, 1).reshape(b * d, b - 1)
+
+
 @partial(jax.jit, static_argnames=("b",))
 def experiment_gram(acc, head, tail, g_in, *, b: int):
     """Exact Gram ``H H^T`` of one experiment (interleaved order), added to ``g_in``, and its
@@ -161,38 +174,25 @@ def experiment_gram(acc, head, tail, g_in, *, b: int):
     ``tail = w[N-b+1:N]`` (``(b-1, d)`` each), ``g_in`` the Gram of earlier experiments (zero
     for the first).  Returns ``(g_in + G, L0)`` with ``G`` of shape ``(b d, b d)`` and
     ``L0 = sum_{t<N} w[t] w[t]^T`` (``d x d``, whole record).
+
+    With ``w`` zero outside the record, the sum of ``h_t h_t^T`` over every window that overlaps
+    it (``t = -(b-1) .. N-1``) is the block Toeplitz matrix of the lagged products ``L_k``; the
+    Hankel columns are the windows ``0 .. j-1``, so ``G`` is that Toeplitz matrix minus the
+    ``b - 1`` windows before the record and the ``b - 1`` past its end: two small GEMMs with the
+    zero-padded edge Hankels (``O(b^3 d^2)`` flops, no ``(b, 2b, d, d)`` gathers).
     """
     d = head.shape[1]
     lag = _lagged_products(acc[0], acc[1], b, d)  # (b, d, d)
-    o_tail = jnp.einsum("ax,cy->acxy", tail, tail)  # (b-1, b-1, d, d)
-    o_head = jnp.einsum("ax,cy->acxy", head, head)
-    # G[0, k] = L_k - sum_{a=0}^{b-2-k} O_tail[a, a+k]
-    k = np.arange(b)[:, None]
-    a = np.arange(b - 1)[None, :]
-    aa = np.broadcast_to(a, (b, b - 1))
-    ok = (a + k) <= (b - 2)
-    corr = jnp.where(ok[..., None, None], o_tail[aa, np.clip(a + k, 0, b - 2)], 0.0).sum(axis=1)
-    g0 = lag - corr  # (b, d, d)
-    # block Toeplitz part
     pq = np.arange(b)[None, :] - np.arange(b)[:, None]  # q - p
     toep = jnp.where(
         (pq >= 0)[..., None, None],
-        g0[np.abs(pq)],
-        jnp.swapaxes(g0[np.abs(pq)], -1, -2),
+        lag[np.abs(pq)],
+        jnp.swapaxes(lag[np.abs(pq)], -1, -2),
     )
-    # diagonal cumulative sums of Delta = O_tail - O_head: cum[p+1, q+1] = cum[p, q] + Delta[p, q].
-    # Sheared so that each diagonal q - p = k is a column, one cumsum does them all (a loop of
-    # b - 1 whole-array updates cost O(b^3 d^2) memory traffic, most of the Gram's time).
-    delta = jnp.pad(o_tail - o_head, ((1, 0), (1, 0), (0, 0), (0, 0)))  # E[p, q] = Delta[p-1, q-1]
-    p_idx = np.arange(b)[:, None]
-    k_idx = np.arange(-(b - 1), b)[None, :]
-    q_idx = p_idx + k_idx
-    inside = (q_idx >= 0) & (q_idx < b)
-    sheared = jnp.where(inside[..., None, None], delta[np.broadcast_to(p_idx, q_idx.shape), np.clip(q_idx, 0, b - 1)], 0.0)
-    diag_sum = jnp.cumsum(sheared, axis=0)  # (b, 2b-1, d, d): C[p, k] = cum[p, p + k]
-    qq = np.arange(b)[None, :]
-    cum = diag_sum[np.broadcast_to(p_idx, (b, b)), qq - p_idx + (b - 1)]
-    g = (toep + cum).transpose(0, 2, 1, 3).reshape(b * d, b * d)
+    hh = _edge_hankel(head, b, front=True)
+    ht = _edge_hankel(tail, b, front=False)
+    edges = jnp.concatenate([hh, ht], axis=1)  # (b d, 2b - 2)
+    g = toep.transpose(0, 2, 1, 3).reshape(b * d, b * d) - edges @ edges.T
     return g_in + g, lag[0]
 
 

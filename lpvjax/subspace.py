@@ -181,9 +181,17 @@ def _project_svd(lfac, *, i: int, m: int, l: int, project: bool):
     return s, u
 
 
-@partial(jax.jit, static_argnames=("n", "i", "m", "l", "method"))
-def _ac(lfac, u, s, *, n: int, i: int, m: int, l: int, method: str):
-    """``A`` and ``C`` (scaled output units) from the observability matrix / the R factor."""
+@partial(jax.jit, static_argnames=("n", "i", "m", "l", "method", "triangular_uf"))
+def _ac(lfac, u, s, *, n: int, i: int, m: int, l: int, method: str, triangular_uf: bool = True):
+    """``A`` and ``C`` (scaled output units) from the observability matrix / the R factor.
+
+    N4SID regresses ``[X_{i+1}; Y_i]`` on ``[X_i; U_f]`` over the columns of the factor.  The
+    ``U_f`` rows of a Cholesky factor are ``[L11, 0]`` with ``L11`` nonsingular, so for any
+    ``A, C`` the ``U_f`` coefficients zero the residual on the first ``m i`` columns and the
+    least-squares ``A, C`` are those of the other columns alone (``triangular_uf``): an
+    ``n``-regressor problem instead of ``n + m i``.  The QR fallback's factor may have a
+    singular ``L11`` and takes the full problem.
+    """
     gam = u[:, :n] * jnp.sqrt(s[:n])
     if method == "moesp":
         a = jnp.linalg.lstsq(gam[:-l], gam[l:])[0]
@@ -195,10 +203,14 @@ def _ac(lfac, u, s, *, n: int, i: int, m: int, l: int, method: str):
     gam_inv = (u[:, :n] / jnp.sqrt(s[:n])).T  # exact pseudo-inverse (orthonormal U_1)
     gamm_inv = jnp.linalg.pinv(gam[:-l])
     z_i = lfac[yf:, :kk].at[:, yf:].set(0.0)  # Y_f / [W_p; U_f]
-    rhs = jnp.concatenate([gam_inv @ z_i, lfac[:mi, :kk]], axis=0)  # [X_i; U_f]
+    x_i = gam_inv @ z_i
+    # [X_i; U_f], or X_i on the columns past U_f's triangle
+    rhs = x_i[:, mi:] if triangular_uf else jnp.concatenate([x_i, lfac[:mi, :kk]], axis=0)
     # serialise the two LAPACK calls (see _factor)
     gamm_inv, rhs = lax.optimization_barrier((gamm_inv, rhs))
     lhs = jnp.concatenate([gamm_inv @ lfac[yf + l:, :kk], lfac[yf:yf + l, :kk]], axis=0)
+    if triangular_uf:
+        lhs = lhs[:, mi:]
     sol = jnp.linalg.lstsq(rhs.T, lhs.T)[0].T
     return sol[:n, :n], sol[n:, :n]
 
@@ -698,12 +710,16 @@ class Projection(eqx.Module):
     #: ``lambda_max / min L_kk^2`` of the channel-scaled input rows of the Gram (a lower bound of
     #: their condition number, as in :func:`lpvjax.scheduling.check_excitation`); ``inf`` if singular.
     input_condition: float = eqx.field(static=True, default=math.inf)
+    #: ``lfac`` is the Gram's Cholesky factor (not the QR fallback's): its ``U_f`` block is
+    #: nonsingular lower triangular, which :func:`_ac` uses.
+    cholesky: bool = eqx.field(static=True, default=True)
 
     def ac(self, order: int) -> tuple[np.ndarray, np.ndarray]:
         """``A`` (n, n) and ``C`` (l, n) in data units for model order ``order``."""
         i, m, l = self.block_rows, self.m, self.l
         order = _check_order(order, i, l)
-        a_s, c_s = _ac(self.lfac, self.uvec, self.sv, n=order, i=i, m=m, l=l, method=self.method)
+        a_s, c_s = _ac(self.lfac, self.uvec, self.sv, n=order, i=i, m=m, l=l, method=self.method,
+                       triangular_uf=self.cholesky)
         a_np = np.asarray(a_s)
         c_np = np.asarray(c_s) * self.rms[m:, None]
         if not (np.isfinite(a_np).all() and np.isfinite(c_np).all()):
@@ -830,7 +846,7 @@ def _projection(inputs, outputs, block_rows, method, regularise, order) -> Proje
         )
 
     return Projection(us, ys, lag0s, lengths, lfac, uvec, sv, rms_np, sv_np, i, m, l, mth, order,
-                      float(lam_max / min_pivot) if min_pivot > 0 else math.inf)
+                      float(lam_max / min_pivot) if min_pivot > 0 else math.inf, not project)
 
 
 def _identify(inputs, outputs, order, block_rows, method, order_rule, threshold, max_order, stabilise=False,

@@ -226,6 +226,19 @@ def test_matches_numpy_oracle(method, m, l, lams):
     assert rel(fr, fr_ref) < 1e-8
 
 
+def test_ac_on_the_columns_past_uf_equals_the_full_regression():
+    """N4SID's [X_i; U_f] regression: dropping U_f's triangle gives the same A, C."""
+    u, y, _ = _small_problem(3, 2, [0.95, 0.7, -0.3], seed=4)
+    i = 6
+    proj = S.projection(u, y, block_rows=i)
+    assert proj.cholesky
+    for n in (1, 2, 3):
+        kw = dict(n=n, i=i, m=3, l=2, method="n4sid")
+        a_fast, c_fast = S._ac(proj.lfac, proj.uvec, proj.sv, triangular_uf=True, **kw)
+        a_full, c_full = S._ac(proj.lfac, proj.uvec, proj.sv, triangular_uf=False, **kw)
+        assert rel(a_fast, a_full) < 1e-10 and rel(c_fast, c_full) < 1e-10
+
+
 def test_methods_agree_with_slicot_when_available():
     ctrlsys = pytest.importorskip("ctrlsys")
     a, b, c, d = make_system([0.9, 0.6, 0.3], m=2, l=2, seed=7)
