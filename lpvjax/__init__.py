@@ -31,6 +31,7 @@ from .errors import DataWarning as DataWarning
 from .errors import ExcitationError as ExcitationError
 from .errors import FitError as FitError
 from .errors import LpvjaxError as LpvjaxError
+from .errors import OrderError as OrderError
 from .isothermal import EquivalentCircuit as EquivalentCircuit
 from .isothermal import IsothermalModel as IsothermalModel
 from .isothermal import IdentifyOptions as IdentifyOptions

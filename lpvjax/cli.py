@@ -229,6 +229,7 @@ def cmd_fit(args) -> int:
             "fit_rms_mv": {f"{r.model.temperature_c:g}": r.rms_mv.tolist() for r in fit.isothermal},
             "notes": [n for r in fit.isothermal for n in r.model.notes],
             "kinetics": fit.kinetics,
+            "borrowed_time_constants": list(fit.borrowed),
         }
 
     model, kind, status, message = fit.model, "subspace", None, None

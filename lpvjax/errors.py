@@ -49,6 +49,17 @@ class FitError(LpvjaxError):
     """Identification or refinement ran on valid input but could not produce a model."""
 
 
+class OrderError(FitError):
+    """The order asked for has no RC reading (complex modes, or modes that meet at a bound).
+
+    ``reason`` is that cause alone, without the advice of the message.
+    """
+
+    def __init__(self, message: str, reason: str = ""):
+        super().__init__(message)
+        self.reason = reason
+
+
 class ExcitationError(DataError):
     """The scheduling input is not persistently exciting enough to identify."""
 

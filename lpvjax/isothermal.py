@@ -25,7 +25,7 @@ from jaxtyping import ArrayLike
 
 from . import subspace
 from .data import Test, median_period, resample, soc
-from .errors import DataError, FitError, LpvjaxError
+from .errors import DataError, FitError, LpvjaxError, OrderError
 from .ocv import OCVTable, overvoltage
 from .scheduling import check_excitation, scheduling_input, spline_design, validate_knots
 from ._lti import lti_outputs
@@ -249,7 +249,48 @@ def _rms_mv(model_abcd, data: Sequence[Prepared]) -> float:
     return 1e3 * float(np.sqrt(se / sum(p.y.size for p in data)))
 
 
-def _identify_physical(proj, data, knots, period, *, order, max_order, block_rows, method, order_rule, max_tau_s):
+#: Factors by which :func:`refine_time_constants` tries each time constant, pass by pass.
+TAU_STEPS = ((0.5, 2 ** -0.5, 2 ** 0.5, 2.0), (2 ** -0.25, 2 ** 0.25), (2 ** -0.125, 2 ** 0.125))
+
+
+def refine_time_constants(
+    data: Sequence[Prepared], knots: np.ndarray, period: float, taus_s: Sequence[float],
+    tau_min_s: float, tau_max_s: float,
+) -> tuple[np.ndarray, float]:
+    """Time constants (s, ascending) near ``taus_s`` that minimise the standard-form fit error.
+
+    A coordinate search in log time constant: each is multiplied in turn by the factors of
+    :data:`TAU_STEPS` (coarse to fine), kept where the squared error of the positive-resistance
+    fit (:func:`lpvjax.physical.fit_standard_form`, resistances re-fitted at every trial)
+    falls, inside ``[tau_min_s, tau_max_s]`` and with the branches distinct.  Returns the time
+    constants and the fit RMS (mV).
+    """
+    pairs = [(p.mu, p.y) for p in data]
+    lo, hi = np.log(tau_min_s), np.log(tau_max_s)
+
+    def sse(log_tau: np.ndarray) -> float:
+        lam = np.sort(np.exp(-period / np.exp(log_tau)))
+        if lam.size > 1 and np.min(np.diff(lam)) <= 1e-9:
+            return np.inf
+        return fit_standard_form(pairs, lam, knots).sse
+
+    best_lt = np.sort(np.clip(np.log(np.asarray(taus_s, np.float64)), lo, hi))
+    best = sse(best_lt)
+    for steps in TAU_STEPS:
+        for k in range(best_lt.size):
+            start = best_lt.copy()
+            for f in steps:
+                trial = start.copy()
+                trial[k] = np.clip(trial[k] + np.log(f), lo, hi)
+                e = sse(trial)
+                if e < best:
+                    best, best_lt = e, trial
+    n_samples = sum(p.y.size for p in data)
+    return np.sort(np.exp(best_lt)), 1e3 * float(np.sqrt(max(best, 0.0) / n_samples))
+
+
+def _identify_physical(proj, data, knots, period, *, order, max_order, block_rows, method, order_rule, max_tau_s,
+                       time_constants_s=None):
     """Order search and physical fit on the projection ``proj`` (see ``identify_isothermal(physical=True)``).
 
     ``proj`` is the MOESP projection: A and C by shift invariance (with this weighting N4SID's
@@ -264,33 +305,44 @@ def _identify_physical(proj, data, knots, period, *, order, max_order, block_row
     tau_min = TAU_MIN_PERIODS * period
     notes: list[str] = []
     rejected: list[tuple[int, str, float | None]] = []
-    for n in ([order] if order is not None else range(n0, 0, -1)):
-        a, c = proj.ac(n)
-        lam = np.linalg.eigvals(a)
-        if np.any(np.abs(lam.imag) > 1e-9 * np.maximum(np.abs(lam), 1.0)):
-            bought = None
-            if not rejected and np.max(np.abs(lam)) < 1.0:  # what the order the singular values chose buys
-                b_, d_, _ = proj.fit_bdx0(a, c)
-                bought = _rms_mv((a, b_, c, d_), data)
-            pairs = ", ".join(f"{z.real:.5g}{z.imag:+.4g}j" for z in lam if z.imag > 0)
-            rejected.append((n, f"complex eigenvalues {pairs} (an oscillatory mode has no RC reading)", bought))
-            continue
-        lam = np.sort(lam.real)
-        lam_b, moved = bound_eigenvalues(lam, period, tau_min, tau_max)
-        if lam_b.size > 1 and np.min(np.diff(lam_b)) <= 1e-9:
-            rejected.append((n, f"two modes meet at a time-constant bound ({np.round(lam, 6).tolist()})", None))
-            continue
-        notes += list(moved)
+    if time_constants_s is not None:
+        taus, rms = refine_time_constants(data, knots, period, time_constants_s, tau_min, tau_max)
+        n = taus.size
+        lam_b = np.exp(-period / taus)
         fit = fit_standard_form([(p.mu, p.y) for p in data], lam_b, knots)
+        start = ", ".join(f"{t:.4g}" for t in sorted(time_constants_s))
+        notes.append(f"time constants {start} s given (order {n}); refined on the data to "
+                     f"{', '.join(f'{t:.4g}' for t in taus)} s ({rms:.3g} mV RMS)")
         notes += [f"positive resistances: {line}" for line in fit.moved]
-        break
     else:
-        if order is not None:
-            raise FitError(f"order {order}: {rejected[0][1]}; choose a lower order (or order=None to search).")
-        raise FitError(
-            f"no order from {n0} down to 1 gives real modes ({'; '.join(r[1] for r in rejected)}); check the "
-            "data (OCV table, SoC drift) or identify with physical=False to see the raw model."
-        )
+        for n in ([order] if order is not None else range(n0, 0, -1)):
+            a, c = proj.ac(n)
+            lam = np.linalg.eigvals(a)
+            if np.any(np.abs(lam.imag) > 1e-9 * np.maximum(np.abs(lam), 1.0)):
+                bought = None
+                if not rejected and np.max(np.abs(lam)) < 1.0:  # what the order the singular values chose buys
+                    b_, d_, _ = proj.fit_bdx0(a, c)
+                    bought = _rms_mv((a, b_, c, d_), data)
+                pairs = ", ".join(f"{z.real:.5g}{z.imag:+.4g}j" for z in lam if z.imag > 0)
+                rejected.append((n, f"complex eigenvalues {pairs} (an oscillatory mode has no RC reading)", bought))
+                continue
+            lam = np.sort(lam.real)
+            lam_b, moved = bound_eigenvalues(lam, period, tau_min, tau_max)
+            if lam_b.size > 1 and np.min(np.diff(lam_b)) <= 1e-9:
+                rejected.append((n, f"two modes meet at a time-constant bound ({np.round(lam, 6).tolist()})", None))
+                continue
+            notes += list(moved)
+            fit = fit_standard_form([(p.mu, p.y) for p in data], lam_b, knots)
+            notes += [f"positive resistances: {line}" for line in fit.moved]
+            break
+        else:
+            if order is not None:
+                raise OrderError(f"order {order}: {rejected[0][1]}; choose a lower order (or order=None to search).",
+                                 rejected[0][1])
+            raise FitError(
+                f"no order from {n0} down to 1 gives real modes ({'; '.join(r[1] for r in rejected)}); check the "
+                "data (OCV table, SoC drift) or identify with physical=False to see the raw model."
+            )
     A = np.diag(lam_b)
     C = -np.ones((1, n))
     sf = StandardForm(A=A, B=fit.B, C=C, D=fit.D, eigenvalues=lam_b, form="diagonal", transform=np.eye(n))
@@ -339,7 +391,7 @@ class IdentifyOptions:
 
     Attributes: see :func:`identify_isothermal` (``order``, ``max_order``, ``block_rows``,
     ``method``, ``period_s``, ``order_rule``, ``check``, ``stabilise``, ``physical``,
-    ``max_tau_s``, ``trim_knee``).
+    ``max_tau_s``, ``trim_knee``, ``time_constants_s``).
     """
 
     order: int | None = None
@@ -353,6 +405,7 @@ class IdentifyOptions:
     physical: bool = True
     max_tau_s: float | None = None
     trim_knee: bool = True
+    time_constants_s: tuple[float, ...] | None = None
 
     def with_(self, **changes) -> IdentifyOptions:
         """A copy with ``changes`` (field names of this class; anything else is a ``TypeError``)."""
@@ -404,6 +457,11 @@ def identify_isothermal(
             test, so that the data see a few time constants of every branch.
         stabilise: only with ``physical=False``: move real eigenvalues outside (0, 1)
             inside and refit B, D (see :func:`lpvjax.subspace.identify`).
+        time_constants_s: starting time constants (s) instead of the subspace step's (e.g.
+            borrowed from neighbouring temperatures where this temperature's own modes at
+            that order are complex): the order is their number, each is refined on the
+            data by :func:`refine_time_constants` and the resistances are fitted with
+            every one positive, as above (``physical=True`` only).
 
     The model's eigenvalues within 1e-3 of 1 (time constants above ~1000
     samples) trigger a warning that suggests a longer period.
@@ -415,6 +473,14 @@ def identify_isothermal(
     tests = list(tests)
     if not tests:
         raise LpvjaxError("identify_isothermal: no tests given; pass the fit tests of one temperature.")
+    if opt.time_constants_s is not None:
+        given = np.asarray(opt.time_constants_s, np.float64)
+        if given.ndim != 1 or given.size == 0 or not np.all(np.isfinite(given) & (given > 0)):
+            raise LpvjaxError(f"identify_isothermal: time_constants_s={opt.time_constants_s!r} is invalid; give "
+                              "one or more positive, finite time constants in seconds.")
+        if not physical:
+            raise LpvjaxError("identify_isothermal: time_constants_s needs physical=True (the resistances are "
+                              "fitted for given time constants); drop one of the two.")
     temps = sorted({t.temperature_c for t in tests})
     if len(temps) > 1:
         raise LpvjaxError(
@@ -458,6 +524,7 @@ def identify_isothermal(
             res, sf, phys_notes = _identify_physical(
                 proj, data, knots, period, order=order, max_order=max_order, block_rows=block_rows,
                 method=method, order_rule=order_rule, max_tau_s=max_tau_s,
+                time_constants_s=opt.time_constants_s,
             )
         notes += [str(w.message) for w in caught] + list(phys_notes)
     else:

@@ -19,7 +19,7 @@ import numpy as np
 from .campaign import Campaign
 from .coverage import KNOT_MARGIN, Coverage, excited_range, expand_knots, identifiable_knots, tie_uncovered
 from .data import Test
-from .errors import DataError, FitError, LpvjaxError
+from .errors import DataError, FitError, LpvjaxError, OrderError
 from .effects import ButlerVolmer, ExtendedModel
 from .isothermal import IdentifyOptions, IsothermalResult, identify_isothermal, prepare
 from .kinetics import effect_parameters, identify_kinetics, rms_mv
@@ -77,13 +77,51 @@ def _is_rc(model) -> bool:
     return model.form == "diagonal" and bool(np.all((lam > 0) & (lam < 1)))
 
 
+def _time_constants_s(model) -> np.ndarray:
+    """Time constants (s, ascending) of a diagonal standard-form model."""
+    return np.sort(-model.dt_s / np.log(np.real(np.asarray(model.eigenvalues))))
+
+
+def _borrow_time_constants(
+    temp: float, others: dict[float, IsothermalResult], tests: Sequence[Test], ocv: OCVTable,
+    knots: np.ndarray, options: IdentifyOptions,
+) -> IsothermalResult:
+    """``temp`` identified with time constants interpolated from ``others`` and refined on its data.
+
+    Each branch's log time constant is interpolated linearly over temperature between the
+    nearest temperatures of ``others`` (constant beyond them); then
+    :func:`~lpvjax.isothermal.identify_isothermal` refines them on this temperature's tests and
+    fits the resistances (``time_constants_s``).
+    """
+    ts = sorted(others)
+    logs = np.array([np.log(_time_constants_s(others[t].model)) for t in ts])
+    start = tuple(float(np.exp(np.interp(temp, ts, logs[:, k]))) for k in range(logs.shape[1]))
+    return identify_isothermal(tests, ocv, knots, options=options.with_(order=len(start), time_constants_s=start))
+
+
+def _borrowed_line(temp: float, why: str, others: dict, own: IsothermalResult, new: IsothermalResult) -> str:
+    """What :func:`_borrow_time_constants` did at ``temp``, with the fit RMS of both models."""
+    below = [t for t in others if t < temp]
+    above = [t for t in others if t > temp]
+    near = [x for x in (max(below) if below else None, min(above) if above else None) if x is not None]
+    taus = ", ".join(f"{t:.4g}" for t in _time_constants_s(new.model))
+
+    def rms(r: IsothermalResult) -> str:
+        return "/".join(f"{v:.3g}" for v in np.asarray(r.rms_mv))
+
+    return (f"{temp:g} degC: order {new.model.order} has no RC reading here ({why[:200]}); its time constants "
+            f"are interpolated over temperature from {' and '.join(f'{t:g}' for t in near)} degC and refined on "
+            f"its own tests to {taus} s: fit RMS {rms(new)} mV (its own order {own.model.order}: {rms(own)} mV)")
+
+
 class CampaignFit(eqx.Module):
     """Result of :func:`fit_campaign`: the LPV model and the isothermal results.
 
     ``knees`` are the end-of-discharge trims; ``coverage`` says, per temperature, which of
     the campaign's knots its data identified and how the others were filled in;
     ``kinetics`` is the report of the Butler-Volmer search (:mod:`lpvjax.kinetics`; empty
-    when it was not run).  ``model`` is an :class:`~lpvjax.effects.ExtendedModel` with the
+    when it was not run); ``borrowed`` has one line per temperature whose time constants were
+    interpolated from the others because the common order had no RC reading there.  ``model`` is an :class:`~lpvjax.effects.ExtendedModel` with the
     effect ``current_dependent_resistance`` where that search kept it, else an
     :class:`~lpvjax.model.LPVModel`.
     """
@@ -95,6 +133,7 @@ class CampaignFit(eqx.Module):
     knees: tuple[Knee, ...] = eqx.field(static=True, default=())
     coverage: tuple[Coverage, ...] = eqx.field(static=True, default=())
     kinetics: str = eqx.field(static=True, default="")
+    borrowed: tuple[str, ...] = eqx.field(static=True, default=())
 
 
 def fit_campaign(
@@ -112,8 +151,11 @@ def fit_campaign(
     values; the most frequent choice (the lower on a tie) becomes the common
     order and the temperatures that chose otherwise are identified again
     with it.  Where that order gives no RC reading at some temperature
-    (complex, non-positive or unstable eigenvalues, as the paper met), the
-    order is lowered step by step, and each step is reported.  ``soc_knots`` default to every
+    (complex, non-positive or unstable eigenvalues, as the paper met) at no more than half
+    of the temperatures, those temperatures take the time constants of the others,
+    interpolated over temperature and refined on their own tests, with their own resistances
+    (reported in ``CampaignFit.borrowed``); where it has none at most temperatures the order
+    is lowered step by step, and each step is reported.  ``soc_knots`` default to every
     10 % SoC that some temperature's data identify (:func:`default_knots`); each temperature
     is identified on the knots its own fit tests excite and written back on all of them, with
     the resistances' SoC shape below its data borrowed from the nearest temperature
@@ -167,33 +209,53 @@ def fit_campaign(
         results[temp] = identify_isothermal(select(temp), ocv, used[temp], options=per_temp)
     votes = tuple((temp, results[temp].model.order) for temp in temps)
 
-    def identify_all(o: int) -> dict[float, IsothermalResult]:
-        out = {}
+    def identify_all(o: int) -> tuple[dict[float, IsothermalResult], dict[float, str]]:
+        """The temperatures identified at order ``o`` with an RC reading, and why the others have none."""
+        out, bad = {}, {}
         for temp in temps:
             if temp in results and results[temp].model.order == o:
-                out[temp] = results[temp]
-                continue
-            say(f"identifying {temp:g} degC with the common order {o} ...")
-            out[temp] = identify_isothermal(select(temp), ocv, used[temp], options=per_temp.with_(order=o))
-        return out
+                r = results[temp]
+            else:
+                say(f"identifying {temp:g} degC with the common order {o} ...")
+                try:
+                    r = identify_isothermal(select(temp), ocv, used[temp], options=per_temp.with_(order=o))
+                except OrderError as e:
+                    bad[temp] = e.reason
+                    continue
+                except LpvjaxError as e:
+                    bad[temp] = str(e)
+                    continue
+            if _is_rc(r.model):
+                out[temp] = r
+            else:
+                bad[temp] = f"{r.model.form} form, eigenvalues {np.round(r.model.eigenvalues, 6).tolist()}"
+        return out, bad
 
+    borrowed: list[str] = []
     if order is None:
         counts = Counter(o for _, o in votes)
         common = min(counts, key=lambda o: (-counts[o], o))
-        # the LPV model needs the RC standard form at every temperature: lower the order until it holds
+        # the LPV model needs the RC standard form at every temperature.  Where the common order
+        # has none at a minority of temperatures, those borrow its time constants from the others
+        # (refined on their own data); where it fails at most, the order is lowered
         while True:
-            try:
-                results = identify_all(common)
-            except LpvjaxError as e:
-                bad = str(e)
-            else:
-                bad = next((f"{t:g} degC: {r.model.form} form, eigenvalues {np.round(r.model.eigenvalues, 6).tolist()}"
-                            for t, r in results.items() if not _is_rc(r.model)), "")
+            at_order, bad = identify_all(common)
             if not bad:
+                results = at_order
+                break
+            if 2 * len(at_order) >= len(temps):
+                for temp, why in bad.items():
+                    own = results[temp]
+                    results[temp] = _borrow_time_constants(temp, at_order, select(temp), ocv, used[temp], per_temp)
+                    borrowed.append(_borrowed_line(temp, why, at_order, own, results[temp]))
+                    say(borrowed[-1])
+                results = {t: at_order.get(t, results[t]) for t in temps}
                 break
             if common == 1:
-                raise FitError(f"no order gives an RC model at every temperature ({bad}); check the data.")
-            say(f"order {common} has no RC reading at {bad}; trying order {common - 1}")
+                why = "; ".join(f"{t:g} degC: {w}" for t, w in bad.items())
+                raise FitError(f"no order gives an RC model at every temperature ({why}); check the data.")
+            say(f"order {common} has no RC reading at {', '.join(f'{t:g}' for t in bad)} degC "
+                f"({next(iter(bad.values()))}); trying order {common - 1}")
             common -= 1
     else:
         common = order
@@ -211,7 +273,7 @@ def fit_campaign(
     if fractions is not None:
         logits = effect_parameters(fractions, np.asarray(model.temperatures_c))
         model = ExtendedModel(model, (ButlerVolmer(jnp.asarray(logits)),))
-    return CampaignFit(model, iso, int(common), votes, knees, coverage, kin_report)
+    return CampaignFit(model, iso, int(common), votes, knees, coverage, kin_report, tuple(borrowed))
 
 
 def _with_kinetics(

@@ -75,3 +75,63 @@ def test_identify_options_equal_keywords():
     assert over.order == 2
     with pytest.raises(TypeError, match="blockrows"):
         fit_campaign(c, blockrows=20)
+
+
+def test_common_order_borrows_time_constants_where_one_temperature_has_no_rc_reading(monkeypatch):
+    """One temperature whose order-2 modes come out complex keeps order 2 with borrowed time constants."""
+    from lpvjax import pipeline
+    from lpvjax.errors import OrderError
+
+    real = pipeline.identify_isothermal
+
+    def injected(tests, ocv, knots, *, options):
+        if tests[0].temperature_c == 25.0 and options.time_constants_s is None:
+            if options.order is None:  # its own vote: order 1
+                return real(tests, ocv, knots, options=options.with_(order=1))
+            raise OrderError(f"order {options.order}: complex eigenvalues (injected)", "complex eigenvalues (injected)")
+        return real(tests, ocv, knots, options=options)
+
+    monkeypatch.setattr(pipeline, "identify_isothermal", injected)
+    c = make_campaign(temperatures=(5.0, 25.0, 45.0), seed=3)
+    fit = fit_campaign(c, kinetics=False)
+    assert fit.order == 2 and dict(fit.order_votes) == {5.0: 2, 25.0: 1, 45.0: 2}
+    assert len(fit.borrowed) == 1 and fit.borrowed[0].startswith("25 degC: order 2 has no RC reading here "
+                                                                  "(complex eigenvalues (injected))")
+    assert "from 5 and 45 degC" in fit.borrowed[0]
+    r25 = {r.model.temperature_c: r for r in fit.isothermal}[25.0]
+    taus = np.sort(-r25.model.dt_s / np.log(np.real(r25.model.eigenvalues)))
+    # the truth at 25 degC: 15 s and 120 s; refined from the 5 and 45 degC models' interpolation
+    assert np.allclose(taus, [15.0, 120.0], rtol=0.15), taus
+    assert float(r25.rms_mv.max()) < 1.3  # the 1 mV noise floor, like the temperatures fitted on their own
+    assert any("given (order 2); refined on the data" in n for n in r25.model.notes)
+
+
+def test_order_lowered_when_most_temperatures_have_no_rc_reading(monkeypatch):
+    from lpvjax import pipeline
+
+    # every temperature votes order 2, which has an RC reading only at 5 degC (at two of three not):
+    # the whole campaign goes to order 1, and nothing is borrowed
+    monkeypatch.setattr(pipeline, "_is_rc", lambda m: m.temperature_c == 5.0 or m.order == 1)
+    fit = fit_campaign(make_campaign(temperatures=(5.0, 25.0, 45.0), seed=3), kinetics=False)
+    assert dict(fit.order_votes) == {5.0: 2, 25.0: 2, 45.0: 2}
+    assert fit.order == 1 and fit.borrowed == ()
+    assert all(r.model.order == 1 for r in fit.isothermal)
+
+
+def test_given_time_constants_are_refined_to_the_truth_and_checked():
+    from lpvjax.isothermal import identify_isothermal
+    from lpvjax.pipeline import campaign_ocv
+
+    c = make_campaign(temperatures=(25.0,), seed=2)
+    tests = c.select(role="fit")
+    knots = default_knots(tests)
+    # the truth at 25 degC is 15 s and 120 s; start a factor of about two off each way
+    r = identify_isothermal(tests, campaign_ocv(c), knots, time_constants_s=(35.0, 60.0))
+    taus = np.sort(-r.model.dt_s / np.log(np.real(r.model.eigenvalues)))
+    assert r.model.order == 2 and np.allclose(taus, [15.0, 120.0], rtol=0.1), taus
+    assert float(r.rms_mv.max()) < 1.3
+    for bad in [(), (10.0, -1.0), (np.nan,)]:
+        with pytest.raises(LpvjaxError, match="time_constants_s"):
+            identify_isothermal(tests, campaign_ocv(c), knots, time_constants_s=bad)
+    with pytest.raises(LpvjaxError, match="needs physical=True"):
+        identify_isothermal(tests, campaign_ocv(c), knots, time_constants_s=(15.0,), physical=False)
