@@ -202,15 +202,14 @@ def _ac(lfac, u, s, *, n: int, i: int, m: int, l: int, method: str, triangular_u
     kk = yf + l
     gam_inv = (u[:, :n] / jnp.sqrt(s[:n])).T  # exact pseudo-inverse (orthonormal U_1)
     gamm_inv = jnp.linalg.pinv(gam[:-l])
-    z_i = lfac[yf:, :kk].at[:, yf:].set(0.0)  # Y_f / [W_p; U_f]
+    c0 = mi if triangular_uf else 0  # the first column of the regression
+    z_i = lfac[yf:, c0:kk].at[:, yf - c0:].set(0.0)  # Y_f / [W_p; U_f]
     x_i = gam_inv @ z_i
-    # [X_i; U_f], or X_i on the columns past U_f's triangle
-    rhs = x_i[:, mi:] if triangular_uf else jnp.concatenate([x_i, lfac[:mi, :kk]], axis=0)
+    # X_i on the columns past U_f's triangle, or [X_i; U_f] on all
+    rhs = x_i if triangular_uf else jnp.concatenate([x_i, lfac[:mi, :kk]], axis=0)
     # serialise the two LAPACK calls (see _factor)
     gamm_inv, rhs = lax.optimization_barrier((gamm_inv, rhs))
-    lhs = jnp.concatenate([gamm_inv @ lfac[yf + l:, :kk], lfac[yf:yf + l, :kk]], axis=0)
-    if triangular_uf:
-        lhs = lhs[:, mi:]
+    lhs = jnp.concatenate([gamm_inv @ lfac[yf + l:, c0:kk], lfac[yf:yf + l, c0:kk]], axis=0)
     sol = jnp.linalg.lstsq(rhs.T, lhs.T)[0].T
     return sol[:n, :n], sol[n:, :n]
 
