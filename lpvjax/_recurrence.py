@@ -51,16 +51,32 @@ def linear_recurrence(a: np.ndarray, b: np.ndarray, x0: np.ndarray | float = 0.0
     shape (...) or scalar.  The affine maps are composed by a log-depth
     prefix scan (``ceil(log2 n)`` vectorised passes), so there is no Python
     loop over samples; with ``|a_k| <= 1`` it is as accurate as the
-    sequential loop (a few ulps of the result's scale).
+    sequential loop (a few ulps of the result's scale).  An ``a`` whose last axis has
+    length 1 is one coefficient for the whole recurrence (an RC branch at a fixed
+    sampling period): the composed map over ``d`` steps is then the scalar ``a^d``, and
+    only ``b`` is swept (the same arithmetic, without the coefficient arrays).
     """
-    a, b = np.broadcast_arrays(np.asarray(a, np.float64), np.asarray(b, np.float64))
-    A, B = a.copy(), b.copy()
-    n = A.shape[-1]
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    shape = np.broadcast_shapes(a.shape, b.shape)
+    n = shape[-1]
+    B = np.array(np.broadcast_to(b, shape), order="C")  # the sweep runs along the last axis
+    constant = a.ndim == 0 or a.shape[-1] == 1
+    A = np.broadcast_to(a, shape[:-1] + (1,)).copy() if constant else np.array(np.broadcast_to(a, shape), order="C")
+    power = A.copy() if constant else None
     d = 1
     while d < n:
         # prefix k := (map k) o (prefix k-d), for all k >= d at once
-        B[..., d:] = A[..., d:] * B[..., :-d] + B[..., d:]
-        A[..., d:] = A[..., d:] * A[..., :-d]
+        if constant:
+            B[..., d:] += power * B[..., :-d]
+            power = power * power
+        else:
+            B[..., d:] = A[..., d:] * B[..., :-d] + B[..., d:]
+            A[..., d:] = A[..., d:] * A[..., :-d]
         d *= 2
-    x0 = np.broadcast_to(np.asarray(x0, np.float64), A.shape[:-1])
+    x0 = np.broadcast_to(np.asarray(x0, np.float64), shape[:-1])
+    if constant:
+        if not np.any(x0):
+            return np.concatenate([x0[..., None], B], axis=-1)
+        A = A ** np.arange(1, n + 1)  # the composed coefficient a^(k+1) that multiplies x0
     return np.concatenate([x0[..., None], A * x0[..., None] + B], axis=-1)

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._recurrence import linear_recurrence
 from .scheduling import node_matrix
 
 #: Node values are kept at or above this fraction of the median |value| of their gain.
@@ -123,14 +124,7 @@ def branch_filter(mu: np.ndarray, lam: np.ndarray) -> np.ndarray:
     """Every input channel filtered by every branch, ``f_k[t] = sum_{j<t} lam_k^(t-1-j) mu[j]``: (n, m, N)."""
     mu = np.asarray(mu, np.float64)
     lam = np.asarray(lam, np.float64)
-    # x_{t+1} = lam x_t + mu_t from x_0 = 0 by a log-depth prefix scan with a constant pole:
-    # the composed map over d steps multiplies by lam^d, a scalar per branch
-    acc = np.repeat(mu.T[None], lam.size, axis=0)  # (n, m, N): after the scan, x_1 ... x_N
-    power, d = lam[:, None, None].copy(), 1
-    while d < mu.shape[0]:
-        acc[..., d:] += power * acc[..., :-d]
-        power, d = power * power, 2 * d
-    return np.concatenate([np.zeros(acc.shape[:-1] + (1,)), acc[..., :-1]], axis=-1)
+    return linear_recurrence(lam[:, None, None], mu.T[None], 0.0)[..., :-1]  # one pole per branch
 
 
 def fit_standard_form(

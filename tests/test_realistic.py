@@ -268,3 +268,21 @@ def test_branch_filter_matches_the_sequential_recursion(rng):
         ref[..., t] = x
         x = lam[:, None] * x + mu[t]
     np.testing.assert_allclose(branch_filter(mu, lam), ref, rtol=0, atol=1e-11 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize("a_shape", [(3, 1), (3, 1001), ()])
+def test_linear_recurrence_constant_and_per_sample_coefficients_match_the_loop(rng, a_shape):
+    """The constant-coefficient sweep (last axis of length 1, or a scalar) and the general one."""
+    from lpvjax._recurrence import linear_recurrence
+
+    a = rng.uniform(0.2, 0.9999, size=a_shape)
+    b, x0 = rng.normal(size=(3, 1001)), rng.normal(size=3)
+    ab = np.broadcast_to(a, b.shape)
+    ref = np.zeros((3, 1002))
+    ref[:, 0] = x0
+    for k in range(1001):
+        ref[:, k + 1] = ab[:, k] * ref[:, k] + b[:, k]
+    got = linear_recurrence(a, b, x0)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    np.testing.assert_allclose(linear_recurrence(a, b, 0.0)[:, 1:], linear_recurrence(a, b, x0)[:, 1:] -
+                               ab.cumprod(axis=1) * x0[:, None], rtol=0, atol=1e-12 * np.abs(ref).max())
