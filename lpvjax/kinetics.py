@@ -36,6 +36,7 @@ from ._lti import lti_outputs
 from .errors import LpvjaxError
 from .isothermal import IsothermalModel, Prepared
 from .physical import branch_filter, fit_standard_form
+from .scheduling import scheduling_input, spline_design
 
 #: Fractions ``f`` of R0 tried (a grid: the summed error is cheap to evaluate, and smooth in f).
 FRACTIONS = (0.1, 0.2, 0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99)
@@ -67,18 +68,6 @@ def _check_fraction(f, what: str) -> None:
         raise LpvjaxError(f"{what} = {f!r}: give a fraction of R0 in [0, 1) (0: no Butler-Volmer part).")
 
 
-def _design(z: np.ndarray, knots: np.ndarray) -> np.ndarray:
-    """:func:`~lpvjax.scheduling.spline_design` on the host, ``[1, max(z - knot, 0) ...]`` (N, s+1): no
-    device program per test length."""
-    z = np.asarray(z, np.float64)[:, None]
-    return np.concatenate([np.ones_like(z), np.maximum(z - np.asarray(knots, np.float64)[None, :], 0.0)], axis=1)
-
-
-def _mu(design: np.ndarray, current: np.ndarray) -> np.ndarray:
-    """:func:`~lpvjax.scheduling.scheduling_input` from the spline design rows ``[1, L(z)]`` (N, s+1)."""
-    return np.concatenate([design * np.minimum(current, 0.0)[:, None], design * np.maximum(current, 0.0)[:, None]], 1)
-
-
 def _r0(model: IsothermalModel, design: np.ndarray, current: np.ndarray) -> np.ndarray:
     """``R0`` (ohm) of ``model`` at each sample, from its spline design rows and current direction
     (discharge at zero current)."""
@@ -87,9 +76,11 @@ def _r0(model: IsothermalModel, design: np.ndarray, current: np.ndarray) -> np.n
     return np.where(current < 0.0, -(design @ d[:s1]), -(design @ d[s1:]))
 
 
-def _effective_mu(model: IsothermalModel, design: np.ndarray, current: np.ndarray, fraction: float) -> np.ndarray:
+def _effective_mu(model: IsothermalModel, z: np.ndarray, design: np.ndarray, current: np.ndarray,
+                  fraction: float) -> np.ndarray:
+    """The scheduling input of the effective current of ``model``'s R0 (``design`` = ``spline_design(z)``)."""
     r0 = np.maximum(_r0(model, design, current), 1e-9)
-    return _mu(design, effective_current(current, r0, fraction, model.temperature_c))
+    return scheduling_input(effective_current(current, r0, fraction, model.temperature_c), z, model.knots)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,19 +89,20 @@ class _Test:
 
     mu: np.ndarray
     y: np.ndarray
+    z: np.ndarray
     current: np.ndarray
     design: np.ndarray
     filt: np.ndarray
 
     @classmethod
     def of(cls, p: Prepared, model: IsothermalModel) -> _Test:
-        return cls(p.mu, p.y, np.asarray(p.test.current_a, np.float64), _design(p.z, model.knots),
+        return cls(p.mu, p.y, p.z, np.asarray(p.test.current_a, np.float64), spline_design(p.z, model.knots),
                    branch_filter(p.mu, np.real(np.diag(model.A))))
 
 
 def feedthrough_input(p: Prepared, model: IsothermalModel, fraction: float) -> np.ndarray:
     """The scheduling input of the feed-through (N, 2(s+1)): ``mu`` of the effective current of ``model``'s R0."""
-    return _effective_mu(model, _design(p.z, model.knots), np.asarray(p.test.current_a, np.float64), fraction)
+    return _effective_mu(model, p.z, spline_design(p.z, model.knots), np.asarray(p.test.current_a, np.float64), fraction)
 
 
 def rms_mv(data: Sequence[Prepared], model: IsothermalModel, fraction: float) -> np.ndarray:
@@ -155,7 +147,7 @@ def _fit(model: IsothermalModel, tests: Sequence[_Test], fraction: float, passes
     fit = None
     for _ in range(passes if fraction > 0 else 1):
         fit = fit_standard_form([(t.mu, t.y) for t in tests], lam, knots, filters=[t.filt for t in tests],
-                                feedthrough=[_effective_mu(current, t.design, t.current, fraction) for t in tests])
+                                feedthrough=[_effective_mu(current, t.z, t.design, t.current, fraction) for t in tests])
         current = dataclasses.replace(model, B=fit.B, D=fit.D)
     assert fit is not None
     if fraction > 0:  # the positivity bound's report is this fit's, not the linear one's

@@ -117,7 +117,7 @@ def node_weights(knots: ArrayLike, soc: float) -> tuple[float, ...]:
     its values at the nodes.  Plain floats, so that a static field may hold them.
     """
     k = np.asarray(knots)
-    phi = np.asarray(spline_design(jnp.asarray([soc]), jnp.asarray(k)))[0] @ np.linalg.inv(node_matrix(k))
+    phi = spline_design(np.asarray([soc], np.float64), k)[0] @ np.linalg.inv(node_matrix(k))
     return tuple(float(x) for x in phi)
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
@@ -33,17 +34,26 @@ from .errors import DataError, ExcitationError
 MIN_CHANNEL_LAGS = 8
 
 
+def _namespace(*arrays):
+    """``jax.numpy`` if any argument is a JAX array (or a tracer), else ``numpy``: the spline
+    functions below run on the host for host data (no device program per record length) and
+    inside jitted code for traced data."""
+    return jnp if any(isinstance(x, jax.Array) for x in arrays) else np
+
+
 def spline_basis(z: ArrayLike, knots: ArrayLike) -> Float[Array, "... s"]:
-    """Linear-spline basis ``L_rho(z) = max(z - rho, 0)``, one column per knot."""
-    z = jnp.asarray(z, jnp.float64)
-    knots = jnp.asarray(knots, jnp.float64)
-    return jnp.maximum(z[..., None] - knots, 0.0)
+    """Linear-spline basis ``L_rho(z) = max(z - rho, 0)``, one column per knot (numpy for numpy input)."""
+    xp = _namespace(z, knots)
+    z = xp.asarray(z, xp.float64)
+    knots = xp.asarray(knots, xp.float64)
+    return xp.maximum(z[..., None] - knots, 0.0)
 
 
 def spline_design(z: ArrayLike, knots: ArrayLike) -> Float[Array, "... s1"]:
     """``[1, L_rho_1(z), ..., L_rho_s(z)]``: the row that multiplies a gain's spline coefficients."""
-    z = jnp.asarray(z, jnp.float64)
-    return jnp.concatenate([jnp.ones_like(z)[..., None], spline_basis(z, knots)], -1)
+    xp = _namespace(z, knots)
+    z = xp.asarray(z, xp.float64)
+    return xp.concatenate([xp.ones_like(z)[..., None], spline_basis(z, knots)], -1)
 
 
 def node_matrix(knots: np.ndarray) -> np.ndarray:
@@ -57,11 +67,15 @@ def node_matrix(knots: np.ndarray) -> np.ndarray:
 
 
 def scheduling_input(current_a: ArrayLike, z: ArrayLike, knots: ArrayLike) -> Float[Array, "... m"]:
-    """Augmented input ``mu = [u_c, p(z) u_c, u_d, p(z) u_d]`` (A and A x SoC), shape (..., 2(s+1))."""
-    i = jnp.asarray(current_a, jnp.float64)
+    """Augmented input ``mu = [u_c, p(z) u_c, u_d, p(z) u_d]`` (A and A x SoC), shape (..., 2(s+1)).
+
+    numpy arrays in, a numpy array out (host); JAX arrays or tracers in, a JAX array out.
+    """
+    xp = _namespace(current_a, z, knots)
+    i = xp.asarray(current_a, xp.float64)
     p = spline_basis(z, knots)
-    u_c, u_d = jnp.minimum(i, 0.0)[..., None], jnp.maximum(i, 0.0)[..., None]
-    return jnp.concatenate([u_c, p * u_c, u_d, p * u_d], axis=-1)
+    u_c, u_d = xp.minimum(i, 0.0)[..., None], xp.maximum(i, 0.0)[..., None]
+    return xp.concatenate([u_c, p * u_c, u_d, p * u_d], axis=-1)
 
 
 def channel_names(knots: Sequence[float]) -> list[str]:

@@ -87,15 +87,6 @@ def test_a_search_that_fails_keeps_the_linear_fit(monkeypatch):
     assert "search failed (LinAlgError: SVD did not converge)" in fit.kinetics, fit.kinetics
 
 
-def test_host_design_and_mu_match_the_scheduling_input(rng):
-    from lpvjax.kinetics import _design, _mu
-    from lpvjax.scheduling import scheduling_input, spline_design
-
-    z, i, knots = rng.uniform(0.0, 1.0, 50), rng.normal(0.0, 3.0, 50), np.array([0.2, 0.5, 0.8])
-    np.testing.assert_allclose(_design(z, knots), np.asarray(spline_design(z, knots)), rtol=0, atol=0)
-    np.testing.assert_allclose(_mu(_design(z, knots), i), np.asarray(scheduling_input(i, z, knots)), rtol=0, atol=1e-15)
-
-
 def test_per_temperature_fractions_round_trip_and_a_scalar_file_still_loads(tmp_path):
     import json
 

@@ -101,3 +101,22 @@ def test_validate_knots():
         validate_knots([10, 50])
     with pytest.raises(ValueError, match="increasing"):
         validate_knots([0.5, 0.2])
+
+
+def test_host_and_device_paths_of_the_spline_functions_agree():
+    """numpy in, numpy out (no device program per record length); JAX in, JAX out; same values."""
+    import jax
+    import jax.numpy as jnp
+
+    from lpvjax.scheduling import spline_design
+
+    rng = np.random.default_rng(3)
+    z, i, knots = rng.uniform(0.0, 1.0, 50), rng.normal(0.0, 3.0, 50), np.array([0.2, 0.5, 0.8])
+    host_d, host_mu = spline_design(z, knots), scheduling_input(i, z, knots)
+    dev_d, dev_mu = spline_design(jnp.asarray(z), knots), scheduling_input(jnp.asarray(i), jnp.asarray(z), knots)
+    assert type(host_d) is np.ndarray and type(host_mu) is np.ndarray
+    assert isinstance(dev_d, jax.Array) and isinstance(dev_mu, jax.Array)
+    np.testing.assert_allclose(host_d, np.asarray(dev_d), rtol=0, atol=0)
+    np.testing.assert_allclose(host_mu, np.asarray(dev_mu), rtol=0, atol=1e-15)
+    traced = jax.jit(lambda i, z: scheduling_input(i, z, knots))(i, z)  # inside jitted code: the JAX path
+    np.testing.assert_allclose(host_mu, np.asarray(traced), rtol=0, atol=1e-15)
