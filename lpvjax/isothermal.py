@@ -29,7 +29,7 @@ from .errors import DataError, FitError, LpvjaxError, OrderError
 from .ocv import OCVTable, overvoltage
 from .scheduling import check_excitation, scheduling_input, spline_design, validate_knots
 from ._lti import lti_outputs
-from .physical import bound_eigenvalues, fit_standard_form
+from .physical import StandardFit, bound_eigenvalues, fit_standard_form
 from .standard_form import StandardForm, to_standard_form
 from .trim import knee, trim
 
@@ -256,37 +256,43 @@ TAU_STEPS = ((0.5, 2 ** -0.5, 2 ** 0.5, 2.0), (2 ** -0.25, 2 ** 0.25), (2 ** -0.
 def refine_time_constants(
     data: Sequence[Prepared], knots: np.ndarray, period: float, taus_s: Sequence[float],
     tau_min_s: float, tau_max_s: float,
-) -> tuple[np.ndarray, float]:
+) -> tuple[np.ndarray, StandardFit, float]:
     """Time constants (s, ascending) near ``taus_s`` that minimise the standard-form fit error.
 
     A coordinate search in log time constant: each is multiplied in turn by the factors of
     :data:`TAU_STEPS` (coarse to fine), kept where the squared error of the positive-resistance
     fit (:func:`lpvjax.physical.fit_standard_form`, resistances re-fitted at every trial)
     falls, inside ``[tau_min_s, tau_max_s]`` and with the branches distinct.  Returns the time
-    constants and the fit RMS (mV).
+    constants, their fit and its RMS (mV).
     """
     pairs = [(p.mu, p.y) for p in data]
     lo, hi = np.log(tau_min_s), np.log(tau_max_s)
 
-    def sse(log_tau: np.ndarray) -> float:
+    def fit_at(log_tau: np.ndarray) -> StandardFit | None:
         lam = np.sort(np.exp(-period / np.exp(log_tau)))
         if lam.size > 1 and np.min(np.diff(lam)) <= 1e-9:
-            return np.inf
-        return fit_standard_form(pairs, lam, knots).sse
+            return None
+        return fit_standard_form(pairs, lam, knots)
+
+    def sse(fit: StandardFit | None) -> float:
+        return np.inf if fit is None else fit.sse
 
     best_lt = np.sort(np.clip(np.log(np.asarray(taus_s, np.float64)), lo, hi))
-    best = sse(best_lt)
+    best = fit_at(best_lt)
     for steps in TAU_STEPS:
         for k in range(best_lt.size):
             start = best_lt.copy()
             for f in steps:
                 trial = start.copy()
                 trial[k] = np.clip(trial[k] + np.log(f), lo, hi)
-                e = sse(trial)
-                if e < best:
-                    best, best_lt = e, trial
+                fit = fit_at(trial)
+                if sse(fit) < sse(best):
+                    best, best_lt = fit, trial
+    if best is None:
+        raise FitError(f"time constants {np.round(np.exp(best_lt), 4).tolist()} s: two branches meet within "
+                       f"[{tau_min_s:.4g}, {tau_max_s:.4g}] s at every trial; give distinct time constants.")
     n_samples = sum(p.y.size for p in data)
-    return np.sort(np.exp(best_lt)), 1e3 * float(np.sqrt(max(best, 0.0) / n_samples))
+    return np.sort(np.exp(best_lt)), best, 1e3 * float(np.sqrt(max(best.sse, 0.0) / n_samples))
 
 
 def _identify_physical(proj, data, knots, period, *, order, max_order, block_rows, method, order_rule, max_tau_s,
@@ -306,10 +312,9 @@ def _identify_physical(proj, data, knots, period, *, order, max_order, block_row
     notes: list[str] = []
     rejected: list[tuple[int, str, float | None]] = []
     if time_constants_s is not None:
-        taus, rms = refine_time_constants(data, knots, period, time_constants_s, tau_min, tau_max)
+        taus, fit, rms = refine_time_constants(data, knots, period, time_constants_s, tau_min, tau_max)
         n = taus.size
         lam_b = np.exp(-period / taus)
-        fit = fit_standard_form([(p.mu, p.y) for p in data], lam_b, knots)
         start = ", ".join(f"{t:.4g}" for t in sorted(time_constants_s))
         notes.append(f"time constants {start} s given (order {n}); refined on the data to "
                      f"{', '.join(f'{t:.4g}' for t in taus)} s ({rms:.3g} mV RMS)")

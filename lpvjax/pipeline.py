@@ -244,12 +244,12 @@ def fit_campaign(
                 results = at_order
                 break
             if 2 * len(at_order) >= len(temps):
+                good = dict(at_order)  # the time constants come from these alone
                 for temp, why in bad.items():
-                    own = results[temp]
-                    results[temp] = _borrow_time_constants(temp, at_order, select(temp), ocv, used[temp], per_temp)
-                    borrowed.append(_borrowed_line(temp, why, at_order, own, results[temp]))
+                    at_order[temp] = _borrow_time_constants(temp, good, select(temp), ocv, used[temp], per_temp)
+                    borrowed.append(_borrowed_line(temp, why, good, results[temp], at_order[temp]))
                     say(borrowed[-1])
-                results = {t: at_order.get(t, results[t]) for t in temps}
+                results = {t: at_order[t] for t in temps}
                 break
             if common == 1:
                 why = "; ".join(f"{t:g} degC: {w}" for t, w in bad.items())
