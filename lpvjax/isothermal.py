@@ -249,6 +249,17 @@ def _rms_mv(model_abcd, data: Sequence[Prepared]) -> float:
     return 1e3 * float(np.sqrt(se / sum(p.y.size for p in data)))
 
 
+def _check_time_constants(taus_s, what: str) -> None:
+    """Time constants must be one or more positive, finite seconds; else an error naming ``what``."""
+    try:
+        given = np.asarray(taus_s, np.float64)
+    except (TypeError, ValueError):
+        given = np.array([np.nan])
+    if given.ndim != 1 or given.size == 0 or not np.all(np.isfinite(given) & (given > 0)):
+        raise LpvjaxError(f"{what}={taus_s!r:.80} is invalid; give one or more positive, finite time constants "
+                          "in seconds.")
+
+
 #: Factors by which :func:`refine_time_constants` tries each time constant, pass by pass.
 TAU_STEPS = ((0.5, 2 ** -0.5, 2 ** 0.5, 2.0), (2 ** -0.25, 2 ** 0.25), (2 ** -0.125, 2 ** 0.125))
 
@@ -265,6 +276,10 @@ def refine_time_constants(
     falls, inside ``[tau_min_s, tau_max_s]`` and with the branches distinct.  Returns the time
     constants, their fit and its RMS (mV).
     """
+    _check_time_constants(taus_s, "refine_time_constants: taus_s")
+    if not (0.0 < tau_min_s < tau_max_s < np.inf):
+        raise LpvjaxError(f"refine_time_constants: the bounds [{tau_min_s!r}, {tau_max_s!r}] s are invalid; give "
+                          "0 < tau_min_s < tau_max_s.")
     pairs = [(p.mu, p.y) for p in data]
     lo, hi = np.log(tau_min_s), np.log(tau_max_s)
 
@@ -479,10 +494,7 @@ def identify_isothermal(
     if not tests:
         raise LpvjaxError("identify_isothermal: no tests given; pass the fit tests of one temperature.")
     if opt.time_constants_s is not None:
-        given = np.asarray(opt.time_constants_s, np.float64)
-        if given.ndim != 1 or given.size == 0 or not np.all(np.isfinite(given) & (given > 0)):
-            raise LpvjaxError(f"identify_isothermal: time_constants_s={opt.time_constants_s!r} is invalid; give "
-                              "one or more positive, finite time constants in seconds.")
+        _check_time_constants(opt.time_constants_s, "identify_isothermal: time_constants_s")
         if not physical:
             raise LpvjaxError("identify_isothermal: time_constants_s needs physical=True (the resistances are "
                               "fitted for given time constants); drop one of the two.")
