@@ -103,12 +103,18 @@ class Candidate:
         name: the effect's library name.
         summary: what it models, one line.
         score: the relative fall of the held-out RMS error (the fit tests' when there are no
-            held-out tests) when the effect is fitted to the residual: 0.3 = 30 % less.
+            held-out tests) when the effect is fitted to the residual: 0.3 = 30 % less, measured
+            against the model refitted without the effect (``base_step`` of its own linearised
+            resistance step), so that it counts the effect's gain alone.
         significant: whether it passes both significance tests (module docstring).
         bic_gain: ``N_eff ln(SSE_before / SSE_after) - k ln N_eff`` on the fit tests.
         n_parameters: ``k``.
-        fit_rms_before_mv, fit_rms_after_mv: RMS error (mV) on the fit tests.
+        fit_rms_before_mv, fit_rms_after_mv: RMS error (mV) on the fit tests, before (the
+            model refitted without the effect: ``base_step`` of its own resistance step) and
+            after (with the effect).
         held_rms_before_mv, held_rms_after_mv: on the held-out tests (NaN if none).
+        base_step: the share (0, 0.5 or 1) of the resistances' own linearised step that,
+            without the effect, fits the fit tests best: the reference of the score.
         parameters: the fitted effect's parameters in SI units.
         effect: the fitted effect (starting point of :func:`repair`); ``None`` if skipped.
         skipped: why it was not scored (the data cannot identify it), or ``None``.
@@ -138,6 +144,7 @@ class Candidate:
     parameters: dict
     effect: Effect | None
     skipped: str | None = None
+    base_step: float = 0.0
     model: object = None
     refit_score: float = float("nan")
     refit_bic_gain: float = float("nan")
@@ -148,7 +155,7 @@ class Candidate:
         out = {k: getattr(self, k) for k in ("name", "score", "refit_score", "significant", "bic_gain",
                                               "refit_bic_gain", "ablation_gain", "n_parameters",
                                               "fit_rms_before_mv", "fit_rms_after_mv", "held_rms_before_mv",
-                                              "held_rms_after_mv", "skipped", "implausible")}
+                                              "held_rms_after_mv", "base_step", "skipped", "implausible")}
         out["parameters"] = self.parameters
         return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in out.items()}
 
@@ -199,12 +206,33 @@ class _Linearisation:
         step = -(self.vt.T @ (jnp.asarray(uw) / self.sv))
         return fitted.effects[-1], step, cost
 
-    def model_with(self, effect: Effect, step, fraction: float):
+    def model_with(self, effect: Effect | None, step, fraction: float):
         """The model after ``fraction`` of the resistance step (``R (1 + fraction d)``, at least
-        ``R / 10``), with ``effect`` added."""
+        ``R / 10``), with ``effect`` added (none when ``None``)."""
         factor = jnp.maximum(1.0 + fraction * step, 0.1)
         moved = eqx.combine(self.unravel(self.flat + jnp.log(factor)), self.prob_r.frozen)
-        return to_model(eqx.tree_at(lambda p: p.effects, moved, tuple(moved.effects) + (effect,)), self.model)
+        if effect is not None:
+            moved = eqx.tree_at(lambda p: p.effects, moved, tuple(moved.effects) + (effect,))
+        return to_model(moved, self.model)
+
+    def own_step(self):
+        """The resistances' own Gauss-Newton step on the base residual, with no effect added:
+        ``d = -V S^-1 U^T w`` (``w`` the refinement residual at the model)."""
+        w = problem_residuals(self.unravel(self.flat), self.prob_r)
+        return -(self.vt.T @ ((self.u.T @ w) / self.sv))
+
+    def baselines(self, fit: Sequence[Test], held: Sequence[Test], base_fit, base_held) -> dict:
+        """``{fraction: (fit residuals, held-out residuals)}`` of the model after ``fraction`` of its
+        own step (:meth:`own_step`) and no effect, for fractions 0, 0.5 and 1: what each of a
+        candidate's trials must beat, so that a score counts the effect's gain and not that of
+        the refit of the resistances which comes with it.  Computed once, on first call."""
+        if getattr(self, "_baselines", None) is None:
+            step = self.own_step()
+            out = {0.0: (list(base_fit), list(base_held))}
+            for fraction in (1.0, 0.5):
+                out[fraction] = residuals_split(self.model_with(None, step, fraction), fit, held, self.ocv)
+            self._baselines = out
+        return self._baselines
 
 
 @eqx.filter_jit
@@ -265,6 +293,10 @@ def _small_lm(normal, x: np.ndarray, max_steps: int, rtol: float = 1e-6) -> tupl
     return x, float(cost), tuple(extra)
 
 
+def _nan_last(x: float) -> float:
+    return x if np.isfinite(x) else np.inf
+
+
 def _check_enough(fit: list[Test], k: int, name: str) -> None:
     n = sum(t.n_samples for t in fit)
     need = max(500, 50 * k)
@@ -294,8 +326,14 @@ def score_candidate(
 
     The effect is fitted from each of its starts to the residual that the model's own
     parameters cannot absorb (:class:`_Linearisation`) and the base takes the matching
-    Gauss-Newton step (or half of it); it is also fitted alone to the raw residual; whichever
-    of the three fits the fit tests best when simulated gives the score.  Every RMS reported is from simulating that model.  With
+    Gauss-Newton step (or half of it); it is also fitted alone to the raw residual.  Of the
+    three trials, the one that fits the fit tests best when simulated is compared with the best the
+    model reaches *without* the effect, after none, half or all of its own resistance step
+    (:meth:`_Linearisation.baselines`, the one that fits the fit tests best): the
+    resistances' step alone lowers the error of a model that was never refined, and an effect
+    fitted alone can absorb a resistance error, and neither gain is the effect's.  That
+    comparison gives the information criterion and the score.  Every RMS reported is from
+    simulating those models.  With
     ``strict`` an effect these tests cannot identify is an error, otherwise it comes back
     ``skipped`` with the reason."""
     cls = effect_class(name)
@@ -319,25 +357,29 @@ def score_candidate(
     starts = cls.starts(base)
     fitted, step, _ = min((linear.fit_effect(st, max_steps) for st in starts), key=lambda r: r[2])
     alone, _, _ = min((linear.fit_effect(st, max_steps, project=False) for st in starts), key=lambda r: r[2])
+    # what the model reaches without the effect: the best fit of its own steps (no share, half, all)
+    ref_fraction, (ref_fit, ref_held) = min(linear.baselines(fit, held, base_fit, base_held).items(),
+                                            key=lambda kv: _nan_last(_sse(kv[1][0])))
+    ref = _sse(ref_fit)
     trials = []
     for effect, fraction in ((fitted, 1.0), (fitted, 0.5), (alone, 0.0)):  # with the base step, or alone
         cand = linear.model_with(effect, step, fraction)
         res, res_held = residuals_split(cand, fit, held, ocv)
         if np.isfinite(sse := _sse(res)):
             trials.append((sse, fraction, cand, res, res_held))
-    if not trials:
+    if not trials or not np.isfinite(ref):
         nan = float("nan")
         return Candidate(name=name, summary=cls.summary, score=-np.inf, significant=False, bic_gain=nan,
                          n_parameters=probe.n_parameters, fit_rms_before_mv=_rms_mv(base_fit),
                          fit_rms_after_mv=nan, held_rms_before_mv=_rms_mv(base_held), held_rms_after_mv=nan,
                          parameters={}, effect=None, skipped="its fit diverged (non-finite simulation)")
     sse1, _, ext, after_fit, after_held = min(trials, key=lambda x: x[0])
-    sse0 = _sse(base_fit)
+    gain = float(np.log(max(ref, 1e-300) / max(sse1, 1e-300)))  # the effect's own gain
     n_eff = effective_samples(base_fit)
     k = fitted.n_parameters
-    bic = n_eff * float(np.log(sse0 / max(sse1, 1e-300))) - k * float(np.log(n_eff))
-    fit0, fit1 = _rms_mv(base_fit), _rms_mv(after_fit)
-    held0, held1 = _rms_mv(base_held), _rms_mv(after_held)
+    bic = n_eff * gain - k * float(np.log(n_eff))
+    fit0, fit1 = _rms_mv(ref_fit), _rms_mv(after_fit)
+    held0, held1 = _rms_mv(ref_held), _rms_mv(after_held)
     score = 1.0 - (held1 / held0 if held else fit1 / fit0)
     score = score if np.isfinite(score) else -np.inf
     added = ext.effects[-1]
@@ -345,5 +387,5 @@ def score_candidate(
     significant = bool(bic > bic_margin and score >= min_improvement and why is None)
     return Candidate(name=name, summary=cls.summary, score=float(score), significant=significant,
                      bic_gain=float(bic), n_parameters=int(k), fit_rms_before_mv=fit0, fit_rms_after_mv=fit1,
-                     held_rms_before_mv=held0, held_rms_after_mv=held1,
+                     held_rms_before_mv=held0, held_rms_after_mv=held1, base_step=float(ref_fraction),
                      parameters=added.physical(), effect=added, model=ext, implausible=why)

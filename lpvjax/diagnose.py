@@ -13,7 +13,9 @@
   until nothing significant is left.
 
 Scoring and significance.  Every candidate is first scored cheaply by a
-linearised joint refit (variable projection, :mod:`lpvjax._scoring`); the
+linearised joint refit (variable projection, :mod:`lpvjax._scoring`), against
+the model refitted the same way without it (its resistances' own linearised
+step), so that the score is the effect's gain and not the refit's; the
 best few with a positive score and a positive information criterion are then
 *confirmed* by a full joint refit (:func:`repair`).  An effect is named only
 if, after its refit, all hold:
@@ -118,14 +120,15 @@ class Diagnosis:
         lines = [self.localisation.format(), "",
                  (f"candidate effects (fitted to the residual of the fit tests ({len(self.fit_sources)}), judged on "
                   f"the held-out tests ({len(self.held_sources)})):")]
-        head = ["effect", "score", "refit", "BIC gain", "k", "fit RMS/mV", "held-out RMS/mV", "significant"]
+        head = ["effect", "score", "refit", "BIC gain", "k", "base step", "fit RMS/mV", "held-out RMS/mV",
+                "significant"]
         rows = []
         for c in self.candidates:
             if c.skipped:
-                rows.append([c.name, "-", "-", "-", str(c.n_parameters), "-", "-", "skipped (below)"])
+                rows.append([c.name, "-", "-", "-", str(c.n_parameters), "-", "-", "-", "skipped (below)"])
                 continue
             rows.append([c.name, f"{c.score:+.3f}", "-" if not np.isfinite(c.refit_score) else f"{c.refit_score:+.3f}",
-                         f"{c.bic_gain:.1f}", str(c.n_parameters),
+                         f"{c.bic_gain:.1f}", str(c.n_parameters), f"{c.base_step:g}",
                          f"{c.fit_rms_before_mv:.3f} -> {c.fit_rms_after_mv:.3f}",
                          "-" if not np.isfinite(c.held_rms_before_mv)
                          else f"{c.held_rms_before_mv:.3f} -> {c.held_rms_after_mv:.3f}",
@@ -135,7 +138,9 @@ class Diagnosis:
             lines.append("  ".join(x.ljust(w) for x, w in zip(r, widths)))
         lines += [f"skipped {c.name}: {c.skipped}" for c in self.candidates if c.skipped]
         lines += [f"implausible {c.name}: {c.implausible}" for c in self.candidates if c.implausible]
-        lines.append("score: linearised refit (variable projection); refit: full joint refit of the contenders")
+        lines.append("score: linearised refit (variable projection), against the model refitted without the effect "
+                     "(base step: the share of its own resistance step that fits best); refit: full joint refit of "
+                     "the contenders")
         lines.append(f"named: {self.best}")
         return "\n".join(lines)
 

@@ -10,11 +10,13 @@ import functools
 import json
 import warnings
 
+import equinox as eqx
 import pytest
 
 from lpvjax import synthetic as S
 from lpvjax._effect_names import EFFECT_NAMES
 from lpvjax.cli import main
+from lpvjax._scoring import _Linearisation, _rms_mv, residuals_split, split_tests
 from lpvjax.diagnose import DiagnoseError, diagnose, find_effects, repair
 from lpvjax.effects import ExtendedModel
 from lpvjax.errors import LpvjaxError
@@ -68,6 +70,25 @@ def test_null_campaign_gets_none():
     assert d.held_rms_mv < 0.12  # the plain model is at the noise floor (0.1 mV)
     wf = find_effects(model, _tests(c), c.ocv)
     assert wf.effects == [] and wf.repairs == () and "no significant effect" in wf.stopped
+
+
+@pytest.mark.slow
+def test_the_resistances_own_step_is_not_credited_to_an_effect():
+    """A model whose resistances are 30 % off (no effect missing): refitting the resistances
+    removes most of the error, and the linearised score must not credit that to any effect."""
+    c, model = _plain()
+    off = eqx.tree_at(lambda m: (m.r_coef, m.r0_coef), model, (1.3 * model.r_coef, 1.3 * model.r0_coef))
+    tests = _tests(c)
+    fit, held = split_tests(tests)
+    base_fit, base_held = residuals_split(off, fit, held, c.ocv)
+    own = _Linearisation(off, fit, c.ocv).baselines(fit, held, base_fit, base_held)
+    assert _rms_mv(own[1.0][0]) < 0.3 * _rms_mv(base_fit)  # the own step takes most of the error away
+    d = diagnose(off, tests, c.ocv, confirm=0)  # the linearised criteria alone decide
+    assert d.best == "none", d.format()
+    for x in d.candidates:
+        if x.skipped is None:
+            assert x.score < 0.05, d.format()
+            assert x.fit_rms_before_mv == pytest.approx(_rms_mv(own[x.base_step][0])), d.format()
 
 
 @pytest.mark.slow
