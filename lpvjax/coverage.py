@@ -112,6 +112,8 @@ class Coverage:
         dropped: the campaign knots that this temperature's data cannot identify.
         tied_to_c: temperature (degC) whose resistance shape was borrowed below the data, or ``None``.
         tied_nodes: SoC nodes whose resistances were borrowed from ``tied_to_c``.
+        collinear: the knots of ``dropped`` that lie inside the data but with too few samples
+            around them to tell their spline channels apart (the model is linear across them).
     """
 
     temperature_c: float
@@ -120,6 +122,7 @@ class Coverage:
     dropped: tuple[float, ...]
     tied_to_c: float | None = None
     tied_nodes: tuple[float, ...] = ()
+    collinear: tuple[float, ...] = ()
 
     def describe(self) -> str:
         """One line for the fit's report."""
@@ -127,11 +130,22 @@ class Coverage:
         if not self.dropped:
             return f"{self.temperature_c:g} degC: the fit tests cover SoC {lo:.2f}-{hi:.2f}; every knot identified"
         first = min(self.knots) if self.knots else 1.0
-        below = [k for k in self.dropped if k < first]
-        above = [k for k in self.dropped if k >= first]
-        many = len(self.dropped) > 1
+        thin = [k for k in self.dropped if np.any(np.isclose(self.collinear, k))]
+        out = [k for k in self.dropped if k not in thin]
+        below = [k for k in out if k < first]
+        above = [k for k in out if k >= first]
+        lines = []
+        if thin:
+            many = len(thin) > 1
+            lines.append(f"{self.temperature_c:g} degC: too few samples near knot{'s' if many else ''} "
+                         f"{', '.join(f'{k:g}' for k in thin)} to identify {'their' if many else 'its'} spline "
+                         f"channels (the data cover SoC {lo:.2f}-{hi:.2f}), so the resistances are linear across "
+                         f"{'them' if many else 'it'} at this temperature")
+        if not out:
+            return "; ".join(lines) + "."
+        many = len(out) > 1
         text = (f"{self.temperature_c:g} degC: the fit tests cover SoC only {lo:.2f}-{hi:.2f}, so knot{'s' if many else ''} "
-                f"{', '.join(f'{k:g}' for k in self.dropped)} {'are' if many else 'is'} not identified there (")
+                f"{', '.join(f'{k:g}' for k in out)} {'are' if many else 'is'} not identified there (")
         parts = []
         if above:
             parts.append("the spline extends linearly above the data")
@@ -141,7 +155,7 @@ class Coverage:
         elif below:
             parts.append(f"the resistances are constant below SoC {first:g}")
         text += "; ".join(parts)
-        return text + "). Simulating there is extrapolation."
+        return "; ".join(lines + [text + "). Simulating there is extrapolation."])
 
 
 def _node_values(model: IsothermalModel) -> tuple[np.ndarray, np.ndarray]:

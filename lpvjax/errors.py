@@ -61,7 +61,16 @@ class OrderError(FitError):
 
 
 class ExcitationError(DataError):
-    """The scheduling input is not persistently exciting enough to identify."""
+    """The scheduling input is not persistently exciting enough to identify.
+
+    ``knots`` are the SoC knots whose spline channels the check found zero, flat or
+    collinear (empty when no knot channel is to blame), so that a caller can identify
+    without them (:func:`lpvjax.pipeline.fit_campaign` does, per temperature).
+    """
+
+    def __init__(self, message: str, knots: tuple[float, ...] = ()):
+        super().__init__(message)
+        self.knots = tuple(float(k) for k in knots)
 
 
 class ModelFileError(DataError):

@@ -19,7 +19,7 @@ import numpy as np
 from .campaign import Campaign
 from .coverage import KNOT_MARGIN, Coverage, excited_range, expand_knots, identifiable_knots, tie_uncovered
 from .data import Test
-from .errors import DataError, FitError, LpvjaxError, OrderError
+from .errors import DataError, ExcitationError, FitError, LpvjaxError, OrderError
 from .effects import ButlerVolmer, ExtendedModel
 from .isothermal import IdentifyOptions, IsothermalResult, identify_isothermal, prepare
 from .kinetics import effect_parameters, identify_kinetics, rms_mv
@@ -80,6 +80,39 @@ def _is_rc(model) -> bool:
 def _time_constants_s(model) -> np.ndarray:
     """Time constants (s, ascending) of a diagonal standard-form model."""
     return np.sort(-model.dt_s / np.log(np.real(np.asarray(model.eigenvalues))))
+
+
+def _identify_thinning(
+    temp: float, tests: Sequence[Test], ocv: OCVTable, knots: np.ndarray, soc_range: tuple[float, float],
+    options: IdentifyOptions, say: Callable[[str], None],
+) -> tuple[IsothermalResult, np.ndarray, tuple[float, ...]]:
+    """``temp`` identified on ``knots``, less the knots its data cannot tell apart.
+
+    Where the excitation check names knots whose spline channels the data leave collinear
+    or flat (:class:`~lpvjax.errors.ExcitationError`: typically a knot just inside the SoC
+    range, with too few samples between it and the end of the data), the one of them
+    nearest an end of ``soc_range`` is dropped at this temperature and the temperature is
+    identified again; the campaign model is linear across the dropped knot there
+    (:func:`~lpvjax.coverage.expand_knots`).  Returns ``(result, knots used, knots dropped)``;
+    an excitation error that names no knot, or one left with a single knot, is raised.
+    """
+    knots = np.asarray(knots, np.float64)
+    dropped: list[float] = []
+    while True:
+        try:
+            return identify_isothermal(tests, ocv, knots, options=options), knots, tuple(dropped)
+        except ExcitationError as e:
+            named = [k for k in e.knots if np.any(np.isclose(knots, k))]
+            if not named or knots.size <= 1:
+                raise
+            lo, hi = soc_range
+            inside = [k for k in named if lo < k < hi] or named
+            drop = min(inside, key=lambda k: min(abs(k - lo), abs(k - hi)))
+            say(f"{temp:g} degC: the data cannot tell the spline channels of knot(s) "
+                f"{', '.join(f'{k:g}' for k in named)} apart (SoC range {lo:.3f}-{hi:.3f}); identifying "
+                f"without knot {drop:g} here")
+            knots = knots[~np.isclose(knots, drop)]
+            dropped.append(float(drop))
 
 
 def _borrow_time_constants(
@@ -204,9 +237,11 @@ def fit_campaign(
     if soc_knots is not None:
         _check_some_temperature_identifies(knots, used, covered)
     results: dict[float, IsothermalResult] = {}
+    thin: dict[float, tuple[float, ...]] = {}
     for temp in temps:
         say(f"identifying {temp:g} degC ...")
-        results[temp] = identify_isothermal(select(temp), ocv, used[temp], options=per_temp)
+        results[temp], used[temp], thin[temp] = _identify_thinning(temp, select(temp), ocv, used[temp], covered[temp],
+                                                                   per_temp, say)
     votes = tuple((temp, results[temp].model.order) for temp in temps)
 
     def identify_all(o: int) -> tuple[dict[float, IsothermalResult], dict[float, str]]:
@@ -264,7 +299,7 @@ def fit_campaign(
         results, fractions, kin_report = _with_kinetics(results, {t: select(t) for t in temps}, ocv, opt.physical)
         say(kin_report)
     iso, coverage = _on_campaign_knots([results[t] for t in temps], [used[t] for t in temps], knots,
-                                       [covered[t] for t in temps])
+                                       [covered[t] for t in temps], [thin[t] for t in temps])
     for c in coverage:
         if c.dropped:
             say(c.describe())
@@ -319,15 +354,16 @@ def _check_some_temperature_identifies(knots: np.ndarray, used: dict, covered: d
 
 def _on_campaign_knots(
     results: Sequence[IsothermalResult], used: Sequence[np.ndarray], knots: np.ndarray,
-    covered: Sequence[tuple[float, float]],
+    covered: Sequence[tuple[float, float]], thin: Sequence[tuple[float, ...]],
 ) -> tuple[tuple[IsothermalResult, ...], tuple[Coverage, ...]]:
-    """Every isothermal model written on the campaign ``knots``, tied below its data (:mod:`lpvjax.coverage`)."""
+    """Every isothermal model written on the campaign ``knots``, tied below its data (:mod:`lpvjax.coverage`);
+    ``thin[a]`` are the knots temperature ``a`` dropped because its data left their channels collinear."""
     models = [expand_knots(r.model, knots) for r in results]
     models, ties = tie_uncovered(models, used)
     coverage = tuple(
         Coverage(float(r.model.temperature_c), (float(c[0]), float(c[1])), tuple(float(k) for k in u),
-                 tuple(float(k) for k in knots if not np.any(np.isclose(u, k))), tied_to, nodes)
-        for r, u, c, (tied_to, nodes) in zip(results, used, covered, ties)
+                 tuple(float(k) for k in knots if not np.any(np.isclose(u, k))), tied_to, nodes, tuple(th))
+        for r, u, c, (tied_to, nodes), th in zip(results, used, covered, ties, thin)
     )
     iso = tuple(eqx.tree_at(lambda x: x.model, r, m) for r, m in zip(results, models))
     return iso, coverage

@@ -261,7 +261,10 @@ def check_excitation(
     rms = np.sqrt(np.mean(mu**2, axis=0))
     problems: list[str] = []
     notes: list[str] = []
-    dead = [names[c] for c in np.flatnonzero(rms <= 1e-12 * max(rms.max(), 1e-300))]
+    blamed: list[int] = []  # the channels named in the problems
+    dead_idx = np.flatnonzero(rms <= 1e-12 * max(rms.max(), 1e-300))
+    blamed += dead_idx.tolist()
+    dead = [names[c] for c in dead_idx]
     if dead:
         problems.append(f"channel(s) {', '.join(dead)} are identically zero")
     scaled = mu / np.where(rms > 0, rms, 1.0)
@@ -272,7 +275,9 @@ def check_excitation(
         cev, cvec = np.linalg.eigh(cg)
         if cev[0] * max_condition < cev[-1]:
             v = cvec[:, 0]
-            involved = [names[c] for c in np.argsort(-np.abs(v)) if abs(v[c]) > 0.2 * np.abs(v).max()]
+            idx = [int(c) for c in np.argsort(-np.abs(v)) if abs(v[c]) > 0.2 * np.abs(v).max()]
+            blamed += idx
+            involved = [names[c] for c in idx]
             problems.append(
                 "channels " + ", ".join(involved) + f" are nearly collinear (channel Gram condition "
                 f"{cev[-1] / max(cev[0], 1e-300):.3g})"
@@ -288,6 +293,7 @@ def check_excitation(
                 evc = np.linalg.eigvalsh(gc)
                 if int(np.count_nonzero(evc > max(evc[-1], 1e-300) * 1e-10)) < need:
                     flat.append(names[c])
+                    blamed.append(c)
             if flat:
                 problems.append(
                     f"the input varies too little in time for {block_rows} block rows: channel(s) "
@@ -307,6 +313,18 @@ def check_excitation(
     if problems and raise_on_failure:
         raise ExcitationError(
             "input is not persistently exciting: " + "; ".join(problems) + ". Move or remove the knots "
-            "named, add charge/discharge steps in the SoC ranges named, or reduce block_rows."
+            "named, add charge/discharge steps in the SoC ranges named, or reduce block_rows.",
+            knots=_channel_knots(blamed, knots, m),
         )
     return report
+
+
+def _channel_knots(channels: Sequence[int], knots: ArrayLike | None, m: int) -> tuple[float, ...]:
+    """The knots of the spline channels among ``channels`` (indices into :func:`scheduling_input`'s
+    ``2 (s + 1)`` channels: per direction the base channel, then one per knot), in order."""
+    if knots is None:
+        return ()
+    k = np.atleast_1d(np.asarray(knots, np.float64))
+    if 2 * (k.size + 1) != m:
+        return ()
+    return tuple(sorted({float(k[c % (k.size + 1) - 1]) for c in channels if c % (k.size + 1)}))

@@ -76,3 +76,54 @@ def test_expand_knots_keeps_the_function(cold_stops_early):
         assert np.allclose(narrow, wider)
     with pytest.raises(LpvjaxError, match="not a subset"):
         expand_knots(m, np.array([0.2, 0.6]))
+
+
+def test_check_excitation_names_the_knots_of_collinear_channels():
+    """Two knots with almost no samples between them: their hinge channels differ by a constant
+    times the base channel nearly everywhere, and the error carries both knots."""
+    from lpvjax.errors import ExcitationError
+    from lpvjax.scheduling import check_excitation, scheduling_input
+
+    rng = np.random.default_rng(3)
+    n = 6000
+    i = np.repeat(rng.choice([-2.0, -1.0, 1.0, 2.0, 0.0], n // 20), 20)
+    z = np.linspace(0.9, 0.53, n)
+    z[-3:] = [0.515, 0.51, 0.505]  # three samples between the knots 0.5 and 0.52
+    knots = np.array([0.3, 0.5, 0.52, 0.7])
+    with pytest.raises(ExcitationError, match="collinear") as err:
+        check_excitation(np.asarray(scheduling_input(i, z, knots)), 10, knots=knots, current_a=i, z=z)
+    assert {0.5, 0.52} <= set(err.value.knots) <= set(knots.tolist())
+
+
+def test_a_knot_the_data_cannot_tell_apart_is_dropped_at_that_temperature(cold_stops_early, monkeypatch):
+    """The excitation check at 5 degC blames knots 0.5 and 0.55 (as on DFN data whose tests end just
+    past a knot): 5 degC is identified without the one inside its data, 25 degC keeps every knot,
+    and the coverage line says so."""
+    import lpvjax.pipeline as P
+    from lpvjax.errors import ExcitationError
+
+    real = P.identify_isothermal
+
+    def picky(tests, ocv, knots, *, options=None, **kw):
+        if tests[0].temperature_c == 5.0 and np.any(np.isclose(knots, 0.55)):
+            raise ExcitationError("channels L(0.5)*u_d, L(0.55)*u_d are nearly collinear", knots=(0.5, 0.55))
+        return real(tests, ocv, knots, options=options, **kw)
+
+    monkeypatch.setattr(P, "identify_isothermal", picky)
+    knots = [0.3, 0.5, 0.55, 0.7, 0.8]
+    fit = fit_campaign(cold_stops_early, order=2, soc_knots=knots, kinetics=False)
+    cov = {x.temperature_c: x for x in fit.coverage}
+    assert cov[25.0].dropped == () and cov[25.0].collinear == ()
+    cold = cov[5.0]
+    assert 0.55 in cold.dropped and cold.collinear == (0.55,) and 0.55 not in cold.knots
+    assert "too few samples near knot 0.55" in cold.describe()
+    assert fit.model.knots.tolist() == knots  # the campaign keeps its knots
+    scores = validate_campaign(fit.model, cold_stops_early, roles=("fit",))
+    assert all(s.rms_mv < 1.5 for s in scores), scores
+
+    def hopeless(tests, ocv, knots, *, options=None, **kw):
+        raise ExcitationError("the current never changes", knots=())
+
+    monkeypatch.setattr(P, "identify_isothermal", hopeless)
+    with pytest.raises(ExcitationError, match="never changes"):  # no knot to blame: the error stands
+        fit_campaign(cold_stops_early, order=2, soc_knots=knots, kinetics=False)
