@@ -41,6 +41,8 @@ from .iterative import identify_iterative as identify_iterative
 from .kinetics import KineticsFit as KineticsFit
 from .kinetics import effective_current as effective_current
 from .kinetics import identify_kinetics as identify_kinetics
+from .knot_search import KnotSearch as KnotSearch
+from .knot_search import search_knots as search_knots
 from .localise import localise as localise
 from .model import LPVModel as LPVModel
 from .model import from_isothermal as from_isothermal

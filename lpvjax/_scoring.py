@@ -23,6 +23,7 @@ from jax.flatten_util import ravel_pytree
 
 from ._lapack_threads import single_thread_lapack
 from ._normal import value_and_jacfwd
+from ._stats import effective_samples as effective_samples
 from ._response import (
     RefineParams,
     batch_response_jit,
@@ -77,18 +78,6 @@ def _rms_mv(res: Sequence[np.ndarray]) -> float:
 
 def _sse(res: Sequence[np.ndarray]) -> float:
     return float(sum(np.sum(r**2) for r in res))
-
-
-def effective_samples(res: Sequence[np.ndarray]) -> float:
-    """``sum N (1 - rho) / (1 + rho)`` over tests; ``rho`` the lag-1 autocorrelation (at least 0)."""
-    total = 0.0
-    for r in res:
-        r = r - r.mean()
-        den = float(np.dot(r, r))
-        rho = float(np.dot(r[1:], r[:-1]) / den) if den > 0 else 0.0
-        rho = min(max(rho, 0.0), 1.0 - 1e-9)
-        total += max(r.size * (1.0 - rho) / (1.0 + rho), 1.0)
-    return total
 
 
 # --------------------------------------------------------------------------

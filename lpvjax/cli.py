@@ -205,6 +205,7 @@ def cmd_fit(args) -> int:
             progress=progress,
             stabilise=args.stabilise,
             kinetics=not args.linear_current,
+            knot_search=not args.fixed_knots,
         )
     except LpvjaxError as e:
         msg = _fit_context(campaign, current[0], e)
@@ -230,6 +231,7 @@ def cmd_fit(args) -> int:
             "notes": [n for r in fit.isothermal for n in r.model.notes],
             "kinetics": fit.kinetics,
             "borrowed_time_constants": list(fit.borrowed),
+            "knot_search": list(fit.knot_search),
         }
 
     model, kind, status, message = fit.model, "subspace", None, None
@@ -840,7 +842,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--max-order", type=_at_least(1), default=6,
                    help="largest order the singular values may choose (default 6)")
     f.add_argument("--soc-knots", type=_knots, default=None,
-                   help="comma-separated SoC knots, fractions in (0, 1) (default: every 10%%)")
+                   help="comma-separated SoC knots, fractions in (0, 1) (default: every 10%% that the data "
+                        "identify, plus the midpoints the knot search adds; see --fixed-knots)")
     f.add_argument("--order-rule", choices=("noise-floor", "gap", "threshold"), default="noise-floor",
                    help="how --max-order picks the order from the singular values (default noise-floor)")
     f.add_argument("--period", type=_positive_float, default=1.0, help="identification sampling period in s (default 1)")
@@ -853,6 +856,10 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--linear-current", action="store_true",
                    help="skip the Butler-Volmer search (lpvjax.kinetics): the model stays linear in current, "
                         "as in the paper")
+    f.add_argument("--fixed-knots", action="store_true",
+                   help="keep the knots every 10 %% SoC: skip the search for added knots (lpvjax.knot_search), "
+                        "which adds a midpoint knot only where it lowers the fit error by more than its gains "
+                        "cost in Akaike's criterion (--soc-knots also skips it)")
     f.add_argument("--refine", action="store_true", help="refine all temperatures jointly after identification")
     f.add_argument("--max-steps", type=_at_least(1), default=100, help="Levenberg-Marquardt step budget for --refine")
     f.add_argument("-o", "--output", metavar="MODEL_JSON", required=True,

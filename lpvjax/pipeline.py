@@ -21,11 +21,13 @@ from .coverage import KNOT_MARGIN, Coverage, excited_range, expand_knots, identi
 from .data import Test
 from .errors import DataError, ExcitationError, FitError, LpvjaxError, OrderError
 from .effects import ButlerVolmer, ExtendedModel
-from .isothermal import IdentifyOptions, IsothermalResult, identify_isothermal, prepare
+from ._lti import lti_outputs
+from .isothermal import IdentifyOptions, IsothermalModel, IsothermalResult, identify_isothermal, prepare
+from .knot_search import Record, search_knots
 from .kinetics import effect_parameters, identify_kinetics, rms_mv
 from .model import LPVModel, check_temperatures, from_isothermal
 from .ocv import OCVTable
-from .scheduling import validate_knots
+from .scheduling import scheduling_input, validate_knots
 from .simulate import simulate
 from .trim import Knee, knee, trim
 
@@ -154,7 +156,8 @@ class CampaignFit(eqx.Module):
     the campaign's knots its data identified and how the others were filled in;
     ``kinetics`` is the report of the Butler-Volmer search (:mod:`lpvjax.kinetics`; empty
     when it was not run); ``borrowed`` has one line per temperature whose time constants were
-    interpolated from the others because the common order had no RC reading there.  ``model`` is an :class:`~lpvjax.effects.ExtendedModel` with the
+    interpolated from the others because the common order had no RC reading there;
+    ``knot_search`` one line per round of the knot search (:mod:`lpvjax.knot_search`).  ``model`` is an :class:`~lpvjax.effects.ExtendedModel` with the
     effect ``current_dependent_resistance`` where that search kept it, else an
     :class:`~lpvjax.model.LPVModel`.
     """
@@ -167,6 +170,7 @@ class CampaignFit(eqx.Module):
     coverage: tuple[Coverage, ...] = eqx.field(static=True, default=())
     kinetics: str = eqx.field(static=True, default="")
     borrowed: tuple[str, ...] = eqx.field(static=True, default=())
+    knot_search: tuple[str, ...] = eqx.field(static=True, default=())
 
 
 def fit_campaign(
@@ -175,6 +179,7 @@ def fit_campaign(
     soc_knots: Sequence[float] | None = None,
     options: IdentifyOptions | None = None,
     kinetics: bool = True,
+    knot_search: bool = True,
     progress: Callable[[str], None] | None = None,
     **keywords,
 ) -> CampaignFit:
@@ -204,6 +209,11 @@ def fit_campaign(
     tests show it (BIC, and at least 1 % lower fit RMS); ``False`` keeps the model linear in
     current.  The search refits the physical standard form, so with ``physical=False``
     (the plain subspace result) it is skipped and ``CampaignFit.kinetics`` says so.
+    ``knot_search`` (default on, only with the default ``soc_knots`` and ``physical=True``)
+    adds, with the time constants fixed, the midpoint knots that lower the fit tests' error
+    by more than their gains cost in an information criterion (:mod:`lpvjax.knot_search`:
+    typically one more knot where the resistances change fastest with SoC, near the end of
+    the data); ``CampaignFit.knot_search`` reports each round.
 
     The identification settings (``order``, ``max_order`` (default 6), ``block_rows``,
     ``method``, ``period_s``, ``order_rule``, ``stabilise``, ``physical``, ``max_tau_s``,
@@ -294,6 +304,12 @@ def fit_campaign(
             common -= 1
     else:
         common = order
+    search_lines: tuple[str, ...] = ()
+    if knot_search and soc_knots is None and opt.physical:
+        results, knots, used, search_lines = _with_knot_search(results, {t: select(t) for t in temps}, ocv, knots,
+                                                               used, covered)
+        for line in search_lines:
+            say(line)
     kin_report, fractions = "", None
     if kinetics:
         results, fractions, kin_report = _with_kinetics(results, {t: select(t) for t in temps}, ocv, opt.physical)
@@ -308,7 +324,32 @@ def fit_campaign(
     if fractions is not None:
         logits = effect_parameters(fractions, np.asarray(model.temperatures_c))
         model = ExtendedModel(model, (ButlerVolmer(jnp.asarray(logits)),))
-    return CampaignFit(model, iso, int(common), votes, knees, coverage, kin_report, tuple(borrowed))
+    return CampaignFit(model, iso, int(common), votes, knees, coverage, kin_report, tuple(borrowed), search_lines)
+
+
+def _with_knot_search(
+    results: dict[float, IsothermalResult], tests: dict[float, tuple[Test, ...]], ocv: OCVTable,
+    knots: np.ndarray, used: dict[float, np.ndarray], covered: dict[float, tuple[float, float]],
+) -> tuple[dict[float, IsothermalResult], np.ndarray, dict[float, np.ndarray], tuple[str, ...]]:
+    """The results on the knots :func:`lpvjax.knot_search.search_knots` adds (the same time constants),
+    with the campaign's knots, each temperature's and the search's report."""
+    records, lam = {}, {}
+    for t, r in results.items():
+        prepared = [prepare(x, ocv, r.model.knots, r.model.dt_s) for x in tests[t]]
+        records[t] = [Record(p.test.current_a, p.z, p.y) for p in prepared]
+        lam[t] = np.real(np.diag(np.asarray(r.model.A)))
+    found = search_knots(records, lam, knots, used, covered)
+    out = dict(results)
+    for t, fit in found.fits.items():
+        m, k = results[t].model, found.used[t]
+        notes = m.notes + tuple(f"positive resistances (knot search): {line}" for line in fit.moved)
+        new = IsothermalModel(m.temperature_c, m.dt_s, k, m.A, fit.B, m.C, fit.D, m.form, m.singular_values,
+                              notes, m.soc_range)
+        mus = [scheduling_input(rec.current_a, rec.z, k) for rec in records[t]]
+        sims = lti_outputs(new.A, new.B, new.C, new.D, mus)
+        rms = np.array([1e3 * np.sqrt(np.mean((y[:, 0] - rec.y) ** 2)) for y, rec in zip(sims, records[t])])
+        out[t] = eqx.tree_at(lambda x: (x.model, x.rms_mv), results[t], (new, rms))
+    return out, found.knots, found.used, found.lines
 
 
 def _with_kinetics(

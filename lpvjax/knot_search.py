@@ -1,0 +1,204 @@
+"""SoC knots where the data ask for them: a greedy search over added knots, judged by an information criterion.
+
+The paper schedules the gains on knots every 10 % SoC.  On electrochemical and real cells
+the resistances change fastest with SoC near the end of the data (the approach to the
+end-of-discharge knee), and a 10 % spline leaves a residual there that no other part of
+the model can take up.  With every temperature's time constants fixed (the subspace
+step's), the gains are a linear least squares in the knots' spline channels
+(:func:`lpvjax.physical.fit_standard_form`, every resistance kept positive at every SoC
+node), so a candidate knot costs one such fit per temperature.  :func:`search_knots`
+tries the midpoint of every gap between the campaign's knots that is at least
+:data:`MIN_GAP` wide and adds the one that lowers the fit tests' squared error most,
+provided Akaike's information criterion falls by more than ``margin``:
+
+``N_eff ln(SSE_before / SSE_after) - 2 k > margin``
+
+where ``k`` is the number of gains the knot adds (two directions times the series and
+every branch resistance, at each temperature whose data identify it) and ``N_eff`` the
+effectively independent residual samples (:func:`lpvjax._stats.effective_samples`: the
+residual of a model error is far from white, so ``N_eff`` is a few per cent of the samples);
+then it searches again, up to ``max_added`` knots.  Akaike's criterion, not the Bayesian
+one of :mod:`lpvjax.diagnose`: a knot does not name a physical effect, it only sets how
+finely the gains follow SoC, and the criterion that targets the prediction error is the
+fitting one for a smoothing choice (on white noise a knot still has to lower the squared
+error by twice its gains' expected share to be added).  A knot is only used at the
+temperatures whose data identify it (:func:`lpvjax.coverage.identifiable_knots`).
+Nothing here looks at held-out tests.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._lti import lti_outputs
+from ._stats import effective_samples
+from .coverage import KNOT_MARGIN, identifiable_knots
+from .physical import StandardFit, branch_filter, fit_standard_form
+from .scheduling import scheduling_input
+
+#: Only gaps between knots at least this wide (SoC fraction) get a midpoint candidate.
+MIN_GAP = 0.1 - 1e-9
+#: At most this many knots are added.
+MAX_ADDED = 3
+#: The margin by which a knot must lower the information criterion (as :mod:`lpvjax.diagnose`'s default).
+MARGIN = 10.0
+
+
+@dataclass(frozen=True)
+class Record:
+    """One fit test as the identification saw it: resampled current (A, discharge > 0), SoC and
+    over-voltage (V), all of one length."""
+
+    current_a: np.ndarray
+    z: np.ndarray
+    y: np.ndarray
+
+
+@dataclass(frozen=True)
+class KnotSearch:
+    """What :func:`search_knots` found.
+
+    Attributes:
+        knots: the campaign's knots after the search (the given ones plus ``added``).
+        added: the knots added, in the order they were chosen.
+        used: per temperature, the knots of ``knots`` that its data identify.
+        fits: per temperature whose knots changed, the standard-form fit on ``used`` (same
+            time constants).
+        lines: one line per round for the fit's report: the best candidate, its gain and
+            whether it was kept.
+    """
+
+    knots: np.ndarray
+    added: tuple[float, ...]
+    used: dict[float, np.ndarray]
+    fits: dict[float, StandardFit]
+    lines: tuple[str, ...]
+
+
+class _Temperature:
+    """One temperature's records, eigenvalues and the branch filters of every channel it may need
+    (computed once: a channel's filter does not depend on the other knots)."""
+
+    def __init__(self, records: Sequence[Record], lam: np.ndarray, knots: np.ndarray):
+        self.records, self.lam = list(records), np.asarray(lam, np.float64)
+        self.cache: dict[float | None, list[tuple[np.ndarray, np.ndarray]]] = {}
+        for k in [None, *knots.tolist()]:
+            self._channel(k)
+
+    def _channel(self, knot: float | None) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per record ``(mu (N, 2), filter (n, 2, N))`` of the charge and discharge channel of ``knot``
+        (the base channels u_c, u_d for ``None``)."""
+        if knot not in self.cache:
+            out = []
+            for r in self.records:
+                full = scheduling_input(r.current_a, r.z, np.array([] if knot is None else [knot]))
+                mu = full[:, [0, 1]] if knot is None else full[:, [1, 3]]
+                out.append((mu, branch_filter(mu, self.lam)))
+            self.cache[knot] = out
+        return self.cache[knot]
+
+    def fit(self, knots: np.ndarray) -> StandardFit:
+        """The standard-form fit on ``knots``, in :func:`scheduling_input`'s channel order."""
+        cols = [self._channel(None)] + [self._channel(float(k)) for k in knots]
+        data, filters = [], []
+        for e, r in enumerate(self.records):
+            per = [c[e] for c in cols]
+            mu = np.concatenate([p[0][:, [0]] for p in per] + [p[0][:, [1]] for p in per], axis=1)
+            filt = np.concatenate([p[1][:, [0]] for p in per] + [p[1][:, [1]] for p in per], axis=1)
+            data.append((mu, r.y))
+            filters.append(filt)
+        return fit_standard_form(data, self.lam, np.asarray(knots, np.float64), filters=filters)
+
+    def residuals(self, fit: StandardFit, knots: np.ndarray) -> list[np.ndarray]:
+        """Open-loop residuals (V) from rest of the fit's model on every record."""
+        n = self.lam.size
+        mus = [scheduling_input(r.current_a, r.z, knots) for r in self.records]
+        ys = lti_outputs(np.diag(self.lam), fit.B, -np.ones((1, n)), fit.D, mus)
+        return [r.y - y[:, 0] for r, y in zip(self.records, ys)]
+
+
+def _candidates(knots: np.ndarray, covered: dict[float, tuple[float, float]], margin: float) -> list[float]:
+    """Midpoints of the gaps of at least :data:`MIN_GAP` that some temperature's data identify."""
+    out = []
+    for a, b in zip(knots[:-1], knots[1:]):
+        if b - a >= MIN_GAP:
+            c = round(0.5 * (a + b), 10)
+            trial = np.sort(np.append(knots, c))
+            if any(np.any(np.isclose(identifiable_knots(trial, rng, margin), c)) for rng in covered.values()):
+                out.append(c)
+    return out
+
+
+def search_knots(
+    records: dict[float, Sequence[Record]],
+    lam: dict[float, np.ndarray],
+    knots: np.ndarray,
+    used: dict[float, np.ndarray],
+    covered: dict[float, tuple[float, float]],
+    *,
+    max_added: int = MAX_ADDED,
+    criterion_margin: float = MARGIN,
+    margin: float = KNOT_MARGIN,
+) -> KnotSearch:
+    """Add, greedily, the SoC knots whose spline channels lower the fit tests' error enough (module docstring).
+
+    Args:
+        records: per temperature, its fit tests as identified (:class:`Record`).
+        lam: per temperature, the eigenvalues (``exp(-period / tau_k)``) of its model, kept fixed.
+        knots: the campaign's knots; ``used``: the knots each temperature identified.
+        covered: per temperature, the SoC range in which both directions were exercised.
+        max_added, criterion_margin: at most this many knots, each lowering the criterion by more than
+            this.
+        margin: the distance below the highest SoC reached within which a knot is not identified.
+    """
+    knots = np.asarray(knots, np.float64)
+    temps = sorted(records)
+    if max_added < 0 or not np.isfinite(criterion_margin):
+        raise ValueError(f"search_knots: max_added={max_added!r} must be >= 0 and criterion_margin="
+                         f"{criterion_margin!r} finite.")
+    state = {t: _Temperature(records[t], lam[t], knots) for t in temps}
+    used = {t: np.asarray(used[t], np.float64) for t in temps}
+    fits = {t: state[t].fit(used[t]) for t in temps}
+    res = [r for t in temps for r in state[t].residuals(fits[t], used[t])]
+    n_eff = effective_samples(res)
+    changed: dict[float, StandardFit] = {}
+    added: list[float] = []
+    lines: list[str] = []
+    while len(added) < max_added:
+        sse0 = sum(f.sse for f in fits.values())
+        best = None
+        for c in _candidates(knots, covered, margin):
+            trial = np.sort(np.append(knots, c))
+            new_used, new_fits, k = {}, {}, 0
+            for t in temps:
+                u = identifiable_knots(trial, covered[t], margin)
+                u = u[np.isin(np.round(u, 10), np.round(np.append(used[t], c), 10))]  # keep earlier drops
+                if np.any(np.isclose(u, c)):
+                    new_used[t], new_fits[t] = u, state[t].fit(u)
+                    k += 2 * (lam[t].size + 1)
+            if not new_fits:
+                continue
+            sse1 = sse0 - sum(fits[t].sse - f.sse for t, f in new_fits.items())
+            gain = n_eff * float(np.log(sse0 / max(sse1, 1e-300))) - 2.0 * k
+            if best is None or gain > best[0]:
+                best = (gain, c, trial, new_used, new_fits, sse0, sse1)
+        if best is None:
+            break
+        gain, c, trial, new_used, new_fits, sse0, sse1 = best
+        where = ", ".join(f"{t:g}" for t in new_used)
+        verdict = "added" if gain > criterion_margin else "not added"
+        lines.append(f"knot {c:g}: fit SSE {sse0:.4g} -> {sse1:.4g} V^2 at {where} degC (Akaike criterion "
+                     f"gain {gain:+.4g} for {2 * sum(lam[t].size + 1 for t in new_used)} gains, N_eff {n_eff:.4g}, "
+                     f"margin {criterion_margin:g}): {verdict}")
+        if gain <= criterion_margin:
+            break
+        knots = trial
+        added.append(float(c))
+        for t in temps:
+            if t in new_used:
+                used[t], fits[t] = new_used[t], new_fits[t]
+                changed[t] = new_fits[t]
+    return KnotSearch(knots, tuple(added), used, changed, tuple(lines))

@@ -1,0 +1,64 @@
+"""The knot search against known truth: a resistance with a kink between two of the paper's knots."""
+
+import numpy as np
+import pytest
+
+from lpvjax._lti import lti_outputs
+from lpvjax.knot_search import Record, search_knots
+from lpvjax.scheduling import node_matrix, scheduling_input
+
+KNOTS = np.round(np.arange(0.1, 0.85, 0.1), 10)  # the paper's knots (0.1 ... 0.8)
+TAU_S, DT_S, CAPACITY_AH = 40.0, 1.0, 2.0
+LAM = np.array([np.exp(-DT_S / TAU_S)])
+
+
+def _record(kink: float | None, seed: int = 0, noise_v: float = 2e-4):
+    """A 0.9 -> 0.12 SoC step test (discharge-heavy, with charge steps) of an order-1 RC cell whose R0
+    rises below ``kink`` (a kink no knot of :data:`KNOTS` can follow); ``None``: R0 linear in SoC."""
+    rng = np.random.default_rng(seed)
+    levels = rng.choice([2.0, 1.0, 3.0, -1.0, -2.0, 0.0], size=2000, p=[0.25, 0.2, 0.15, 0.15, 0.1, 0.15])
+    i = np.repeat(levels, rng.integers(5, 40, size=levels.size))
+    z = 0.9 - np.cumsum(i) * DT_S / 3600.0 / CAPACITY_AH
+    stop = int(np.argmax(z < 0.12)) or z.size
+    i, z = i[:stop], z[:stop]
+    knots = np.sort(np.append(KNOTS, kink)) if kink is not None else KNOTS
+    nodes = np.append(knots, 1.0)
+    r0 = 0.03 + 0.01 * nodes + (0.3 * np.maximum(kink - nodes, 0.0) if kink is not None else 0.0)
+    r1 = np.full(nodes.size, 0.015)
+    minv = np.linalg.inv(node_matrix(knots))
+    d = -(minv @ r0)
+    b = minv @ (r1 * (1.0 - LAM[0]))
+    B = np.concatenate([b, b])[None, :]
+    D = np.concatenate([d, d])[None, :]
+    y = lti_outputs(np.diag(LAM), B, -np.ones((1, 1)), D, [scheduling_input(i, z, knots)])[0][:, 0]
+    return Record(i, z, y + noise_v * rng.standard_normal(y.size))
+
+
+def _search(records, **kw):
+    return search_knots({25.0: records}, {25.0: LAM}, KNOTS, {25.0: KNOTS}, {25.0: (0.125, 0.9)}, **kw)
+
+
+def test_the_knot_where_the_resistance_bends_is_added_and_the_fit_reaches_the_noise():
+    rec = _record(kink=0.45)
+    found = _search([rec])
+    assert found.added[0] == pytest.approx(0.45), found.lines
+    assert 0.45 in found.knots.tolist() and np.any(np.isclose(found.used[25.0], 0.45))
+    assert found.lines[0].startswith("knot 0.45:") and found.lines[0].endswith("added")
+    # with the knot the fit is at the noise floor (2e-4 V): the residual is the noise
+    sse = found.fits[25.0].sse
+    assert sse / rec.y.size < 1.3 * 2e-4**2, (sse / rec.y.size, found.lines)
+
+
+def test_no_knot_is_added_where_the_paper_knots_already_fit():
+    found = _search([_record(kink=None, seed=1)])
+    assert found.added == () and found.fits == {} and found.knots.tolist() == KNOTS.tolist(), found.lines
+    assert found.lines and found.lines[-1].endswith("not added")
+
+
+def test_max_added_and_bad_settings():
+    rec = _record(kink=0.45)
+    assert _search([rec], max_added=0).added == ()
+    with pytest.raises(ValueError, match="max_added"):
+        _search([rec], max_added=-1)
+    with pytest.raises(ValueError, match="criterion_margin"):
+        _search([rec], criterion_margin=float("nan"))
