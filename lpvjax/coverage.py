@@ -177,7 +177,8 @@ def tie_uncovered(models: Sequence[IsothermalModel], used: Sequence[np.ndarray])
     ``models`` are on the campaign knots (:func:`expand_knots`), ``used[a]``
     the knots model ``a`` identified.  At a node below the lowest used knot
     ``rho_a`` of model ``a``, ``R_a(node) = R_a(rho_a) * R_b(node) / R_b(rho_a)``
-    for every resistance (R0 and each R_k, each direction), where ``b`` is the
+    for R0 and, with ``R_b`` the sum of ``b``'s branch resistances, for each R_k (each
+    direction), where ``b`` is the
     nearest temperature (in 1/T) that identified that node, provided both
     ratios' values are positive; otherwise the constant extension stays.
     Time constants do not depend on SoC and are left alone.  Returns the
@@ -206,7 +207,11 @@ def tie_uncovered(models: Sequence[IsothermalModel], used: Sequence[np.ndarray])
             continue
         r0a, rka = r0a.copy(), rka.copy()
         r0a[:, nodes] = r0a[:, [edge]] * r0b[:, nodes] / r0b[:, [edge]]
-        rka[:, :, nodes] = rka[:, :, [edge]] * rkb[:, :, nodes] / rkb[:, :, [edge]]
+        # the branches take the shape of the donor's *sum* of branch resistances: how the sum splits
+        # between branches at one node is far less certain than the sum, and one branch held near
+        # its floor at the edge would multiply the borrowed values a hundredfold
+        total = rkb.sum(axis=0)  # (2, s+1)
+        rka[:, :, nodes] = rka[:, :, [edge]] * (total[:, nodes] / total[:, [edge]])[None]
         out[a] = _with_node_values(m, r0a, rka)
         info.append((float(models[b].temperature_c), tuple(float(k) for k in knots[nodes])))
     return out, info

@@ -127,3 +127,32 @@ def test_a_knot_the_data_cannot_tell_apart_is_dropped_at_that_temperature(cold_s
     monkeypatch.setattr(P, "identify_isothermal", hopeless)
     with pytest.raises(ExcitationError, match="never changes"):  # no knot to blame: the error stands
         fit_campaign(cold_stops_early, order=2, soc_knots=knots, kinetics=False)
+
+
+def test_branches_below_the_data_follow_the_donors_branch_sum():
+    """A donor whose first branch is held near its floor at the edge node (the split between branches
+    is the uncertain part of a fit) must not multiply the borrowed branch values: the branches take
+    the shape of the donor's branch sum, R0 the donor's R0."""
+    from lpvjax.coverage import _node_values, _with_node_values, tie_uncovered
+    from lpvjax.isothermal import IsothermalModel
+
+    knots = np.array([0.2, 0.3, 0.5])
+    lam = np.exp(-1.0 / np.array([20.0, 200.0]))
+
+    def model(temp, r0_nodes, rk_nodes):
+        blank = IsothermalModel(temp, 1.0, knots, np.diag(lam), np.zeros((2, 8)), -np.ones((1, 2)), np.zeros((1, 8)),
+                                "diagonal", np.ones(3))
+        r0 = np.tile(np.asarray(r0_nodes, float), (2, 1))
+        rk = np.stack([np.tile(np.asarray(r, float), (2, 1)) for r in rk_nodes])
+        return _with_node_values(blank, r0, rk)
+
+    # nodes 0.2, 0.3, 0.5, 1.0; the donor (5 degC) has data down to 0.2, the cold one (-5 degC) from 0.3
+    donor = model(5.0, [0.08, 0.06, 0.05, 0.05], [[0.03, 1e-4, 0.01, 0.01], [0.01, 0.04, 0.02, 0.02]])
+    cold = model(-5.0, [0.2, 0.15, 0.12, 0.12], [[0.02, 0.02, 0.02, 0.02], [0.05, 0.05, 0.04, 0.04]])
+    out, info = tie_uncovered([cold, donor], [knots[1:], knots])
+    assert info[0] == (5.0, (0.2,)) and info[1] == (None, ())
+    r0, rk = _node_values(out[0])
+    assert np.allclose(r0[:, 0], 0.15 * 0.08 / 0.06)  # R0 follows the donor's R0
+    ratio = (0.03 + 0.01) / (1e-4 + 0.04)  # the donor's branch sum, node 0.2 over node 0.3
+    assert np.allclose(rk[:, :, 0], np.array([[0.02], [0.05]]) * ratio)
+    assert np.allclose(rk[:, :, 1:], _node_values(cold)[1][:, :, 1:])  # at and above the data: unchanged
