@@ -204,6 +204,12 @@ def _list(x) -> float | list[float]:
 # the library
 
 
+#: A dynamic hysteresis M below -this (mV) at any temperature knot is implausible (M >= 0 by definition).
+MAX_NEGATIVE_HYSTERESIS_MV = 1.0
+#: A hysteresis rate gamma below this (the state settling over more than a full discharge) is implausible.
+MIN_HYSTERESIS_GAMMA = 1.0
+
+
 class Hysteresis(Effect):
     """Plett's one-state dynamic hysteresis plus an instantaneous term: ``y += M h + M0 s``.
 
@@ -240,6 +246,18 @@ class Hysteresis(Effect):
         _, hs = jax.lax.scan(step, jnp.stack([h0, jnp.sign(h0)]), (a, sgn))
         m, m0 = sig.at_temperature(self.m_mv), sig.at_temperature(self.m0_mv)
         return y + 1e-3 * (m * hs[:, 0] + m0 * hs[:, 1])
+
+    def implausible(self):
+        m = np.asarray(self.m_mv, np.float64)
+        gamma = float(np.exp(self.log_gamma))
+        if m.min() < -MAX_NEGATIVE_HYSTERESIS_MV:
+            return (f"the dynamic hysteresis M is negative ({m.min():.3g} mV at temperature knot {int(m.argmin())}): "
+                    "the charge branch would lie below the discharge branch, so the term absorbs an offset "
+                    "(OCV table, its temperature dependence) rather than hysteresis")
+        if gamma < MIN_HYSTERESIS_GAMMA:
+            return (f"the hysteresis state settles only every {1.0 / gamma:.3g} of SoC moved (gamma {gamma:.3g}), "
+                    "beyond a full discharge: it acts as a slow drift or offset, not hysteresis")
+        return None
 
     def physical(self):
         return {"M_v": _list(1e-3 * self.m_mv), "M0_v": _list(1e-3 * self.m0_mv),

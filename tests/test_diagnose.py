@@ -218,3 +218,20 @@ def test_soc_time_constants_beyond_tenfold_are_implausible():
     why = SocTimeConstants(jnp.asarray([np.log(1.5), 0.0, np.log(4 * MAX_TAU_FACTOR)]), pin).implausible()
     assert why is not None and "40x" in why
     assert "0.05x" in SocTimeConstants(jnp.asarray([np.log(0.05), 0.0, 0.0]), pin).implausible()
+
+
+def test_hysteresis_with_a_negative_magnitude_or_no_settling_is_implausible():
+    """M >= 0 by definition (the charge branch above the discharge branch), and a state that settles
+    only over more than a full discharge is an offset or drift, not hysteresis."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from lpvjax.effects import Hysteresis
+
+    def hyst(m_mv, gamma):
+        return Hysteresis(jnp.asarray(m_mv), jnp.zeros(len(m_mv)), jnp.asarray(np.log(gamma)), jnp.asarray(0.0))
+
+    assert hyst([8.6, 12.2], 5.0).implausible() is None
+    assert hyst([-0.5, 12.2], 5.0).implausible() is None  # within 1 mV of zero: noise
+    assert "negative" in hyst([-6.8, 3.6], 5.0).implausible()
+    assert "settles only every 2 of SoC" in hyst([8.6, 12.2], 0.5).implausible()
