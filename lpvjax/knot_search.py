@@ -36,6 +36,7 @@ import numpy as np
 from ._lti import lti_outputs
 from ._stats import effective_samples
 from .coverage import KNOT_MARGIN, identifiable_knots
+from .errors import LpvjaxError
 from .physical import StandardFit, branch_filter, fit_standard_form
 from .scheduling import scheduling_input
 
@@ -157,7 +158,7 @@ def search_knots(
     knots = np.asarray(knots, np.float64)
     temps = sorted(records)
     if max_added < 0 or not np.isfinite(criterion_margin):
-        raise ValueError(f"search_knots: max_added={max_added!r} must be >= 0 and criterion_margin="
+        raise LpvjaxError(f"search_knots: max_added={max_added!r} must be >= 0 and criterion_margin="
                          f"{criterion_margin!r} finite.")
     state = {t: _Temperature(records[t], lam[t], knots) for t in temps}
     used = {t: np.asarray(used[t], np.float64) for t in temps}

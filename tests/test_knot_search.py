@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from lpvjax._lti import lti_outputs
+from lpvjax.errors import LpvjaxError
 from lpvjax.knot_search import Record, search_knots
 from lpvjax.scheduling import node_matrix, scheduling_input
 
@@ -58,7 +59,7 @@ def test_no_knot_is_added_where_the_paper_knots_already_fit():
 def test_max_added_and_bad_settings():
     rec = _record(kink=0.45)
     assert _search([rec], max_added=0).added == ()
-    with pytest.raises(ValueError, match="max_added"):
+    with pytest.raises(LpvjaxError, match="max_added"):
         _search([rec], max_added=-1)
-    with pytest.raises(ValueError, match="criterion_margin"):
+    with pytest.raises(LpvjaxError, match="criterion_margin"):
         _search([rec], criterion_margin=float("nan"))
