@@ -37,7 +37,7 @@ from ._lti import lti_outputs
 from ._stats import effective_samples
 from .coverage import KNOT_MARGIN, identifiable_knots
 from .errors import LpvjaxError
-from .physical import StandardFit, branch_filter, fit_standard_form
+from .physical import StandardFit, _test_gram, branch_filter, standard_form_from_gram
 from .scheduling import scheduling_input
 
 #: Only gaps between knots at least this wide (SoC fraction) get a midpoint candidate.
@@ -80,38 +80,54 @@ class KnotSearch:
 
 
 class _Temperature:
-    """One temperature's records, eigenvalues and the branch filters of every channel it may need
-    (computed once: a channel's filter does not depend on the other knots)."""
+    """One temperature's normal equations over every channel a knot set may use, formed once.
 
-    def __init__(self, records: Sequence[Record], lam: np.ndarray, knots: np.ndarray):
+    The regressors of :func:`lpvjax.physical.fit_standard_form` are, per branch and for the
+    feed-through, one column per channel (a direction's base current or its hinge at one
+    knot), and a knot set uses a subset of the channels: its normal equations (each test's
+    initial state eliminated) are a principal submatrix of those over all channels.  So the
+    Gram over every channel of the campaign's knots and candidates costs one pass over the
+    data, and each trial knot set a small solve (:func:`lpvjax.physical.standard_form_from_gram`).
+    """
+
+    def __init__(self, records: Sequence[Record], lam: np.ndarray, keys: Sequence[float]):
         self.records, self.lam = list(records), np.asarray(lam, np.float64)
-        self.cache: dict[float | None, list[tuple[np.ndarray, np.ndarray]]] = {}
-        for k in [None, *knots.tolist()]:
-            self._channel(k)
+        self._build(sorted({float(k) for k in keys}))
 
-    def _channel(self, knot: float | None) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Per record ``(mu (N, 2), filter (n, 2, N))`` of the charge and discharge channel of ``knot``
-        (the base channels u_c, u_d for ``None``)."""
-        if knot not in self.cache:
-            out = []
-            for r in self.records:
-                full = scheduling_input(r.current_a, r.z, np.array([] if knot is None else [knot]))
-                mu = full[:, [0, 1]] if knot is None else full[:, [1, 3]]
-                out.append((mu, branch_filter(mu, self.lam)))
-            self.cache[knot] = out
-        return self.cache[knot]
+    def _build(self, keys: list[float]) -> None:
+        n = self.lam.size
+        self.keys = keys
+        hinge = np.asarray(keys, np.float64)
+        ng = 2 * (len(keys) + 1)  # channels: per direction the base current, then one hinge per key
+        self.S = np.zeros(((n + 1) * ng,) * 2)
+        self.r = np.zeros((n + 1) * ng)
+        self.yy, self.schur = 0.0, []
+        for rec in self.records:
+            mu = scheduling_input(rec.current_a, rec.z, hinge)  # (N, ng), direction-major
+            filt = branch_filter(mu, self.lam)  # (n, ng, N)
+            phi = np.concatenate([-filt.reshape(n * ng, rec.y.size).T, mu], axis=1)
+            g_pp, h_p, g_px, gi, h_x, y_rest = _test_gram(phi, rec.y, self.lam)
+            self.S += g_pp - g_px @ gi @ g_px.T
+            self.r += h_p - g_px @ (gi @ h_x)
+            self.yy += y_rest
+            self.schur.append((g_px, gi, h_x))
+
+    def _columns(self, knots: np.ndarray) -> np.ndarray:
+        """Indices into the all-channel regressors of the knot set's columns, in
+        :func:`lpvjax.physical.fit_standard_form`'s order (gain-major, then direction, base, knots)."""
+        if any(float(k) not in self.keys for k in knots):
+            self._build(sorted(set(self.keys) | {float(k) for k in knots}))
+        s1, g1 = knots.size + 1, len(self.keys) + 1
+        local = [0] + [1 + self.keys.index(float(k)) for k in knots]
+        chans = [d * g1 + c for d in range(2) for c in local]
+        return np.array([g * 2 * g1 + c for g in range(self.lam.size + 1) for c in chans])
 
     def fit(self, knots: np.ndarray) -> StandardFit:
-        """The standard-form fit on ``knots``, in :func:`scheduling_input`'s channel order."""
-        cols = [self._channel(None)] + [self._channel(float(k)) for k in knots]
-        data, filters = [], []
-        for e, r in enumerate(self.records):
-            per = [c[e] for c in cols]
-            mu = np.concatenate([p[0][:, [0]] for p in per] + [p[0][:, [1]] for p in per], axis=1)
-            filt = np.concatenate([p[1][:, [0]] for p in per] + [p[1][:, [1]] for p in per], axis=1)
-            data.append((mu, r.y))
-            filters.append(filt)
-        return fit_standard_form(data, self.lam, np.asarray(knots, np.float64), filters=filters)
+        """The standard-form fit on ``knots`` (the same as :func:`lpvjax.physical.fit_standard_form`)."""
+        knots = np.asarray(knots, np.float64)
+        idx = self._columns(knots)
+        schur = [(g_px[idx], gi, h_x) for g_px, gi, h_x in self.schur]
+        return standard_form_from_gram(self.S[np.ix_(idx, idx)], self.r[idx], self.yy, schur, self.lam, knots)
 
     def residuals(self, fit: StandardFit, knots: np.ndarray) -> list[np.ndarray]:
         """Open-loop residuals (V) from rest of the fit's model on every record."""
@@ -160,7 +176,8 @@ def search_knots(
     if max_added < 0 or not np.isfinite(criterion_margin):
         raise LpvjaxError(f"search_knots: max_added={max_added!r} must be >= 0 and criterion_margin="
                          f"{criterion_margin!r} finite.")
-    state = {t: _Temperature(records[t], lam[t], knots) for t in temps}
+    keys = set(knots.tolist()) | set(_candidates(knots, covered, margin))
+    state = {t: _Temperature(records[t], lam[t], sorted(keys)) for t in temps}
     used = {t: np.asarray(used[t], np.float64) for t in temps}
     fits = {t: state[t].fit(used[t]) for t in temps}
     res = [r for t in temps for r in state[t].residuals(fits[t], used[t])]

@@ -157,29 +157,57 @@ def fit_standard_form(
     0: no penalty).
     """
     lam = np.asarray(lam, np.float64)
-    n, s1 = lam.size, knots.size + 1
-    m = 2 * s1
-    minv = _node_inverse(knots)  # coef = minv @ node values
-    tmat = np.kron(np.eye(2 * (n + 1)), minv)  # node values of every (gain, direction) -> coefficients
-    p = (n + 1) * m
-    S = np.zeros((p, p))
-    r = np.zeros(p)
-    yy = 0.0
-    schur = []  # per test (G_px, G_xx^+, h_x): the initial state follows from the gains
+    n, m = lam.size, 2 * (knots.size + 1)
+    tmat = _node_transform(knots, n)
+    schur = []  # per test (G_px, G_xx^+, h_x) in the spline basis: the initial state follows from the gains
+    S, r, yy = np.zeros((tmat.shape[0],) * 2), np.zeros(tmat.shape[0]), 0.0
     for e, (mu, y) in enumerate(data):
         mu_d = mu if feedthrough is None else feedthrough[e]
-        N = y.size
-        # regressors: column (k, j) = -filter_lam_k(mu_j), then D columns mu_j
         filt = branch_filter(mu, lam) if filters is None else filters[e]
-        phi = np.concatenate([-filt.reshape(n * m, N).T, mu_d], axis=1) @ tmat  # (N, p), node-value basis
-        xcol = -(lam[None, :] ** np.arange(N)[:, None])  # x0 response (N, n)
-        g_pp, g_px, g_xx = phi.T @ phi, phi.T @ xcol, xcol.T @ xcol
-        h_p, h_x = phi.T @ y, xcol.T @ y
-        gi = np.linalg.pinv(g_xx, rcond=1e-13, hermitian=True)
+        # regressors: column (k, j) = -filter_lam_k(mu_j), then D columns mu_j
+        phi = np.concatenate([-filt.reshape(n * m, y.size).T, mu_d], axis=1)
+        g_pp, h_p, g_px, gi, h_x, y_rest = _test_gram(phi, y, lam)
         S += g_pp - g_px @ gi @ g_px.T
         r += h_p - g_px @ (gi @ h_x)
-        yy += float(y @ y - h_x @ gi @ h_x)
+        yy += y_rest
         schur.append((g_px, gi, h_x))
+    return standard_form_from_gram(S, r, yy, schur, lam, knots, floor_fraction=floor_fraction, smooth=smooth,
+                                   node_names=node_names)
+
+
+def _node_transform(knots: np.ndarray, n: int) -> np.ndarray:
+    """Node values of every (gain, direction) -> spline coefficients, for ``n`` branches and R0."""
+    return np.kron(np.eye(2 * (n + 1)), _node_inverse(knots))
+
+
+def _test_gram(phi: np.ndarray, y: np.ndarray, lam: np.ndarray):
+    """One test's normal-equation blocks for regressors ``phi`` (N, p) with its free initial state:
+    ``(G_pp, h_p, G_px, G_xx^+, h_x, y.y - h_x G_xx^+ h_x)``."""
+    xcol = -(lam[None, :] ** np.arange(y.size)[:, None])  # x0 response (N, n)
+    gi = np.linalg.pinv(xcol.T @ xcol, rcond=1e-13, hermitian=True)
+    h_x = xcol.T @ y
+    return phi.T @ phi, phi.T @ y, phi.T @ xcol, gi, h_x, float(y @ y - h_x @ gi @ h_x)
+
+
+def standard_form_from_gram(
+    S: np.ndarray, r: np.ndarray, yy: float, schur: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    lam: np.ndarray, knots: np.ndarray, *, floor_fraction: float | None = FLOOR_FRACTION,
+    smooth: float | None = SMOOTH, node_names: Sequence[str] | None = None,
+) -> StandardFit:
+    """:func:`fit_standard_form` from its normal equations in the spline basis.
+
+    ``S`` (p, p) and ``r`` (p,) are the regressors' Gram and right-hand side with every
+    test's initial state eliminated (Schur complement), ``yy`` the matching ``y.y``, and
+    ``schur`` per test ``(G_px, G_xx^+, h_x)`` to recover its initial state; ``p = (n + 1) m``
+    in the column order of :func:`fit_standard_form`.  A caller that fits one data set on many
+    knot sets (:mod:`lpvjax.knot_search`) forms these once for every channel it may use and
+    takes principal submatrices.
+    """
+    lam = np.asarray(lam, np.float64)
+    n, s1 = lam.size, knots.size + 1
+    m = 2 * s1
+    tmat = _node_transform(knots, n)
+    S, r = tmat.T @ S @ tmat, tmat.T @ r  # node-value basis
     # sign so that every bounded variable is a resistance-like positive quantity
     sign = np.concatenate([np.repeat(1.0 / (1.0 - lam), m), -np.ones(m)])
     # node value v = w / sign: b = R (1 - lam) for branches, D = -R0; w are resistances (ohm)
@@ -214,10 +242,10 @@ def fit_standard_form(
             )
         moved = tuple(lines)
     v = w / sign
+    sse = float(yy - 2 * r @ v + v @ S @ v)
     coef = tmat @ v
     B = coef[: n * m].reshape(n, m)
     D = coef[n * m :].reshape(1, m)
-    sse = float(yy - 2 * r @ v + v @ S @ v)
-    # initial states of each test for the chosen gains: x0 = G_xx^+ (h_x - G_px^T v)
-    x0s = [gi @ (h_x - g_px.T @ v) for g_px, gi, h_x in schur]
-    return StandardFit(B, D, np.stack(x0s), moved, sse)
+    # initial states of each test for the chosen gains: x0 = G_xx^+ (h_x - G_px^T coef)
+    x0s = [gi @ (h_x - g_px.T @ coef) for g_px, gi, h_x in schur]
+    return StandardFit(B, D, np.stack(x0s) if x0s else np.zeros((0, n)), moved, sse)

@@ -63,3 +63,20 @@ def test_max_added_and_bad_settings():
         _search([rec], max_added=-1)
     with pytest.raises(LpvjaxError, match="criterion_margin"):
         _search([rec], criterion_margin=float("nan"))
+
+
+def test_the_gram_of_every_channel_gives_the_same_fit_as_fit_standard_form():
+    """The search takes each knot set's normal equations as a principal submatrix of those over
+    every channel; the plain fit on that knot set is the oracle."""
+    from lpvjax.knot_search import _Temperature
+    from lpvjax.physical import fit_standard_form
+
+    recs = [_record(kink=0.45, seed=2), _record(kink=0.45, seed=3)]
+    lam = np.exp(-DT_S / np.array([15.0, 150.0]))
+    state = _Temperature(recs, lam, [0.15, 0.25, 0.45, *KNOTS.tolist()])
+    for knots in (KNOTS, np.sort(np.append(KNOTS, 0.45)), np.array([0.25, 0.5, 0.7])):
+        got = state.fit(knots)
+        want = fit_standard_form([(scheduling_input(r.current_a, r.z, knots), r.y) for r in recs], lam, knots)
+        assert np.allclose(got.B, want.B, rtol=1e-8, atol=1e-12) and np.allclose(got.D, want.D, rtol=1e-8, atol=1e-12)
+        assert np.allclose(got.x0, want.x0, rtol=1e-6, atol=1e-9) and got.sse == pytest.approx(want.sse, rel=1e-8)
+        assert got.moved == want.moved
