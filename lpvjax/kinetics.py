@@ -35,7 +35,7 @@ from ._constants import FARADAY, KELVIN, R_GAS
 from ._lti import lti_outputs
 from .errors import LpvjaxError
 from .isothermal import IsothermalModel, Prepared
-from .physical import branch_filter, fit_standard_form
+from .physical import BranchNormals, branch_normals, fit_standard_form
 from .scheduling import scheduling_input, spline_design
 
 #: Fractions ``f`` of R0 tried (a grid: the summed error is cheap to evaluate, and smooth in f).
@@ -85,19 +85,20 @@ def _effective_mu(model: IsothermalModel, z: np.ndarray, design: np.ndarray, cur
 
 @dataclasses.dataclass(frozen=True)
 class _Test:
-    """What every refit of one prepared test reuses: its signals, spline design and branch filters."""
+    """What every refit of one prepared test reuses: its signals, spline design and the normal-equation
+    blocks of its branch regressors (:func:`lpvjax.physical.branch_normals`)."""
 
     mu: np.ndarray
     y: np.ndarray
     z: np.ndarray
     current: np.ndarray
     design: np.ndarray
-    filt: np.ndarray
+    normals: BranchNormals
 
     @classmethod
     def of(cls, p: Prepared, model: IsothermalModel) -> _Test:
         return cls(p.mu, p.y, p.z, np.asarray(p.test.current_a, np.float64), spline_design(p.z, model.knots),
-                   branch_filter(p.mu, np.real(np.diag(model.A))))
+                   branch_normals(p.mu, p.y, np.real(np.diag(model.A))))
 
 
 def feedthrough_input(p: Prepared, model: IsothermalModel, fraction: float) -> np.ndarray:
@@ -146,7 +147,7 @@ def _fit(model: IsothermalModel, tests: Sequence[_Test], fraction: float, passes
     current = model  # the R0 inside the effective current: the last pass's
     fit = None
     for _ in range(passes if fraction > 0 else 1):
-        fit = fit_standard_form([(t.mu, t.y) for t in tests], lam, knots, filters=[t.filt for t in tests],
+        fit = fit_standard_form([(t.mu, t.y) for t in tests], lam, knots, normals=[t.normals for t in tests],
                                 feedthrough=[_effective_mu(current, t.z, t.design, t.current, fraction) for t in tests])
         current = dataclasses.replace(model, B=fit.B, D=fit.D)
     assert fit is not None

@@ -134,6 +134,7 @@ def fit_standard_form(
     *,
     feedthrough: Sequence[np.ndarray] | None = None,
     filters: Sequence[np.ndarray] | None = None,
+    normals: Sequence[BranchNormals] | None = None,
     floor_fraction: float | None = FLOOR_FRACTION,
     smooth: float | None = SMOOTH,
     node_names: Sequence[str] | None = None,
@@ -145,7 +146,9 @@ def fit_standard_form(
     of the feed-through alone (default each test's ``mu``; the series resistance then
     multiplies an effective current, e.g. :func:`lpvjax.kinetics.effective_current`);
     ``filters``, one per test, are ``branch_filter(mu, lam)`` computed once by a caller that
-    refits the same tests many times.  Minimises the open-loop squared error of
+    refits the same tests many times; ``normals``, one per test, go further
+    (:func:`branch_normals`: every normal-equation block that does not involve the
+    feed-through, for a caller that changes only ``feedthrough``).  Minimises the open-loop squared error of
     all tests (one free initial state each) subject to ``R_k(node) =
     b_k(node) / (1 - lam_k) >= floor`` and ``R0(node) = -D(node) >= floor``
     at every SoC node and direction, with ``floor = floor_fraction`` times the
@@ -163,10 +166,13 @@ def fit_standard_form(
     S, r, yy = np.zeros((tmat.shape[0],) * 2), np.zeros(tmat.shape[0]), 0.0
     for e, (mu, y) in enumerate(data):
         mu_d = mu if feedthrough is None else feedthrough[e]
-        filt = branch_filter(mu, lam) if filters is None else filters[e]
-        # regressors: column (k, j) = -filter_lam_k(mu_j), then D columns mu_j
-        phi = np.concatenate([-filt.reshape(n * m, y.size).T, mu_d], axis=1)
-        g_pp, h_p, g_px, gi, h_x, y_rest = _test_gram(phi, y, lam)
+        if normals is not None:
+            g_pp, h_p, g_px, gi, h_x, y_rest = normals[e].with_feedthrough(mu_d, y)
+        else:
+            filt = branch_filter(mu, lam) if filters is None else filters[e]
+            # regressors: column (k, j) = -filter_lam_k(mu_j), then D columns mu_j
+            phi = np.concatenate([-filt.reshape(n * m, y.size).T, mu_d], axis=1)
+            g_pp, h_p, g_px, gi, h_x, y_rest = _test_gram(phi, y, lam)
         S += g_pp - g_px @ gi @ g_px.T
         r += h_p - g_px @ (gi @ h_x)
         yy += y_rest
@@ -178,6 +184,42 @@ def fit_standard_form(
 def _node_transform(knots: np.ndarray, n: int) -> np.ndarray:
     """Node values of every (gain, direction) -> spline coefficients, for ``n`` branches and R0."""
     return np.kron(np.eye(2 * (n + 1)), _node_inverse(knots))
+
+
+@dataclass(frozen=True)
+class BranchNormals:
+    """One test's normal-equation blocks of the branch regressors and its initial state
+    (:func:`branch_normals`): what every refit with another feed-through input reuses."""
+
+    phi_b: np.ndarray  # (N, n m): column (k, j) = -filter_lam_k(mu_j)
+    xcol: np.ndarray  # (N, n): the initial state's response
+    g_bb: np.ndarray
+    h_b: np.ndarray
+    g_bx: np.ndarray
+    gi: np.ndarray
+    h_x: np.ndarray
+    y_rest: float
+
+    def with_feedthrough(self, mu_d: np.ndarray, y: np.ndarray):
+        """The blocks of :func:`_test_gram` for the regressors ``[phi_b, mu_d]``."""
+        g_bd = self.phi_b.T @ mu_d
+        g_pp = np.block([[self.g_bb, g_bd], [g_bd.T, mu_d.T @ mu_d]])
+        h_p = np.concatenate([self.h_b, mu_d.T @ y])
+        g_px = np.concatenate([self.g_bx, mu_d.T @ self.xcol], axis=0)
+        return g_pp, h_p, g_px, self.gi, self.h_x, self.y_rest
+
+
+def branch_normals(mu: np.ndarray, y: np.ndarray, lam: np.ndarray, filt: np.ndarray | None = None) -> BranchNormals:
+    """The feed-through-free blocks of one test's normal equations (``filt``: its
+    ``branch_filter(mu, lam)``, computed here when ``None``)."""
+    lam = np.asarray(lam, np.float64)
+    filt = branch_filter(mu, lam) if filt is None else filt
+    phi_b = -filt.reshape(-1, y.size).T
+    xcol = -(lam[None, :] ** np.arange(y.size)[:, None])
+    gi = np.linalg.pinv(xcol.T @ xcol, rcond=1e-13, hermitian=True)
+    h_x = xcol.T @ y
+    return BranchNormals(phi_b, xcol, phi_b.T @ phi_b, phi_b.T @ y, phi_b.T @ xcol, gi, h_x,
+                         float(y @ y - h_x @ gi @ h_x))
 
 
 def _test_gram(phi: np.ndarray, y: np.ndarray, lam: np.ndarray):

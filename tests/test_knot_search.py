@@ -1,4 +1,5 @@
-"""The knot search against known truth: a resistance with a kink between two of the paper's knots."""
+"""The knot search against known truth (a resistance with a kink between two of the paper's knots), and the
+reuse of the standard-form normal equations that it and the kinetics search rely on."""
 
 import numpy as np
 import pytest
@@ -80,3 +81,20 @@ def test_the_gram_of_every_channel_gives_the_same_fit_as_fit_standard_form():
         assert np.allclose(got.B, want.B, rtol=1e-8, atol=1e-12) and np.allclose(got.D, want.D, rtol=1e-8, atol=1e-12)
         assert np.allclose(got.x0, want.x0, rtol=1e-6, atol=1e-9) and got.sse == pytest.approx(want.sse, rel=1e-8)
         assert got.moved == want.moved
+
+
+def test_branch_normals_reused_with_another_feedthrough_give_the_plain_fit():
+    """The kinetics refits keep each test's branch blocks (lpvjax.physical.branch_normals) and change
+    only the feed-through input; the plain fit on the same input is the oracle."""
+    from lpvjax.physical import branch_normals, fit_standard_form
+
+    recs = [_record(kink=0.45, seed=4), _record(kink=None, seed=5)]
+    lam = np.exp(-DT_S / np.array([15.0, 150.0]))
+    data = [(scheduling_input(r.current_a, r.z, KNOTS), r.y) for r in recs]
+    normals = [branch_normals(mu, y, lam) for mu, y in data]
+    for scale in (1.0, 0.7):  # e.g. an effective current for the series resistance
+        feed = [scale * np.tanh(mu) for mu, _ in data]
+        got = fit_standard_form(data, lam, KNOTS, feedthrough=feed, normals=normals)
+        want = fit_standard_form(data, lam, KNOTS, feedthrough=feed)
+        assert np.allclose(got.B, want.B, rtol=1e-9, atol=1e-13) and np.allclose(got.D, want.D, rtol=1e-9, atol=1e-13)
+        assert np.allclose(got.x0, want.x0, rtol=1e-7, atol=1e-10) and got.sse == pytest.approx(want.sse, rel=1e-9)
