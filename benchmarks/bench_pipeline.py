@@ -29,7 +29,7 @@ os.environ.setdefault("LPVJAX_CACHE_DIR", "off")
 import jax  # noqa: E402
 
 import lpvjax  # noqa: E402
-from lpvjax import campaign, data, isothermal, ocv, physical, pipeline, scheduling, subspace, trim  # noqa: E402
+from lpvjax import campaign, data, isothermal, kinetics, ocv, physical, pipeline, scheduling, subspace, trim  # noqa: E402
 
 #: (label, module, function name): the stages, in pipeline order.
 STAGES = [
@@ -44,6 +44,7 @@ STAGES = [
     ("RMS simulations (isothermal, batched)", isothermal, "lti_outputs"),
     ("order search (per temperature)", isothermal, "_identify_physical"),
     ("identify one temperature", isothermal, "identify_isothermal"),
+    ("knot search", pipeline, "_with_knot_search"),
     ("Butler-Volmer search (kinetics)", pipeline, "identify_kinetics"),
     ("fit_campaign", pipeline, "fit_campaign"),
     ("validate_campaign", pipeline, "validate_campaign"),
@@ -78,13 +79,14 @@ def _wrap(label, owner, name):
 
     setattr(owner, name, timed)
     # modules that imported the function by name get the wrapper too
-    for mod in (pipeline, isothermal, campaign, data, ocv, subspace, trim):
+    for mod in (pipeline, isothermal, campaign, data, ocv, subspace, trim, kinetics):
         if getattr(mod, name, None) is fn:
             setattr(mod, name, timed)
 
 
 for label, owner, name in STAGES:
-    _wrap(label, owner, name)
+    if hasattr(owner, name):  # an older checkout (run against it for a side-by-side) may lack a stage
+        _wrap(label, owner, name)
 
 
 def one_pass(args):
