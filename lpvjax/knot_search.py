@@ -117,7 +117,7 @@ class _Temperature:
         :func:`lpvjax.physical.fit_standard_form`'s order (gain-major, then direction, base, knots)."""
         if any(float(k) not in self.keys for k in knots):
             self._build(sorted(set(self.keys) | {float(k) for k in knots}))
-        s1, g1 = knots.size + 1, len(self.keys) + 1
+        g1 = len(self.keys) + 1
         local = [0] + [1 + self.keys.index(float(k)) for k in knots]
         chans = [d * g1 + c for d in range(2) for c in local]
         return np.array([g * 2 * g1 + c for g in range(self.lam.size + 1) for c in chans])
