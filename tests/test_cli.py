@@ -33,6 +33,20 @@ def test_fit_validate_json(small_campaign, fitted, capsys):
         assert set(t) == {"file", "role", "temperature_c", "rms_mv", "rms_mv_soc_5_95", "knee_trimmed_s"}
         assert 0.5 < t["rms_mv"] < 3.0  # 1 mV noise in the synthetic data
     assert files["pulse_15C.csv"]["role"] == "validate"
+    # the knot search's rounds are in the file (on this equivalent-circuit cell it adds nothing)
+    rounds = doc_meta(model)["knot_search"]
+    assert rounds and all(line.startswith("knot ") for line in rounds) and rounds[-1].endswith("not added")
+
+
+def doc_meta(model):
+    return json.loads(model.read_text())["metadata"]
+
+
+def test_fixed_knots_skips_the_knot_search(small_campaign, tmp_path, capsys):
+    model = tmp_path / "f.json"
+    assert main(["fit", str(small_campaign), "--order", "2", "--block-rows", "20", "--fixed-knots", "--linear-current",
+                 "-o", str(model)]) == 0
+    assert doc_meta(model)["knot_search"] == [] and "knot 0." not in capsys.readouterr().err
 
 
 def test_fit_refine(small_campaign, tmp_path, capsys):
