@@ -37,7 +37,7 @@ from ._lti import lti_outputs
 from ._stats import effective_samples
 from .coverage import KNOT_MARGIN, identifiable_knots
 from .errors import LpvjaxError
-from .physical import StandardFit, _test_gram, branch_filter, standard_form_from_gram
+from .physical import StandardFit, branch_normals, eliminate_initial_states, standard_form_from_gram
 from .scheduling import scheduling_input
 
 #: Only gaps between knots at least this wide (SoC fraction) get a midpoint candidate.
@@ -95,22 +95,14 @@ class _Temperature:
         self._build(sorted({float(k) for k in keys}))
 
     def _build(self, keys: list[float]) -> None:
-        n = self.lam.size
         self.keys = keys
-        hinge = np.asarray(keys, np.float64)
-        ng = 2 * (len(keys) + 1)  # channels: per direction the base current, then one hinge per key
-        self.S = np.zeros(((n + 1) * ng,) * 2)
-        self.r = np.zeros((n + 1) * ng)
-        self.yy, self.schur = 0.0, []
-        for rec in self.records:
-            mu = scheduling_input(rec.current_a, rec.z, hinge)  # (N, ng), direction-major
-            filt = branch_filter(mu, self.lam)  # (n, ng, N)
-            phi = np.concatenate([-filt.reshape(n * ng, rec.y.size).T, mu], axis=1)
-            g_pp, h_p, g_px, gi, h_x, y_rest = _test_gram(phi, rec.y, self.lam)
-            self.S += g_pp - g_px @ gi @ g_px.T
-            self.r += h_p - g_px @ (gi @ h_x)
-            self.yy += y_rest
-            self.schur.append((g_px, gi, h_x))
+        hinge = np.asarray(keys, np.float64)  # channels: per direction the base current, then one hinge per key
+
+        def blocks(rec: Record):
+            mu = scheduling_input(rec.current_a, rec.z, hinge)  # (N, 2 (len(keys) + 1)), direction-major
+            return branch_normals(mu, rec.y, self.lam).with_feedthrough(mu, rec.y)
+
+        self.S, self.r, self.yy, self.schur = eliminate_initial_states(blocks(rec) for rec in self.records)
 
     def _columns(self, knots: np.ndarray) -> np.ndarray:
         """Indices into the all-channel regressors of the knot set's columns, in

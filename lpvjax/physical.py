@@ -160,25 +160,26 @@ def fit_standard_form(
     0: no penalty).
     """
     lam = np.asarray(lam, np.float64)
-    n, m = lam.size, 2 * (knots.size + 1)
-    tmat = _node_transform(knots, n)
-    schur = []  # per test (G_px, G_xx^+, h_x) in the spline basis: the initial state follows from the gains
-    S, r, yy = np.zeros((tmat.shape[0],) * 2), np.zeros(tmat.shape[0]), 0.0
-    for e, (mu, y) in enumerate(data):
-        mu_d = mu if feedthrough is None else feedthrough[e]
-        if normals is not None:
-            g_pp, h_p, g_px, gi, h_x, y_rest = normals[e].with_feedthrough(mu_d, y)
-        else:
-            filt = branch_filter(mu, lam) if filters is None else filters[e]
-            # regressors: column (k, j) = -filter_lam_k(mu_j), then D columns mu_j
-            phi = np.concatenate([-filt.reshape(n * m, y.size).T, mu_d], axis=1)
-            g_pp, h_p, g_px, gi, h_x, y_rest = _test_gram(phi, y, lam)
-        S += g_pp - g_px @ gi @ g_px.T
-        r += h_p - g_px @ (gi @ h_x)
-        yy += y_rest
-        schur.append((g_px, gi, h_x))
+    S, r, yy, schur = eliminate_initial_states(
+        (normals[e] if normals is not None else branch_normals(mu, y, lam, None if filters is None else filters[e]))
+        .with_feedthrough(mu if feedthrough is None else feedthrough[e], y)
+        for e, (mu, y) in enumerate(data))
     return standard_form_from_gram(S, r, yy, schur, lam, knots, floor_fraction=floor_fraction, smooth=smooth,
                                    node_names=node_names)
+
+
+def eliminate_initial_states(blocks) -> tuple[np.ndarray, np.ndarray, float, list]:
+    """``(S, r, yy, schur)``: the tests' normal equations summed with each test's free initial state
+    eliminated (Schur complement), from per-test blocks ``(G_pp, h_p, G_px, G_xx^+, h_x, y_rest)``
+    (:meth:`BranchNormals.with_feedthrough`); ``schur`` keeps per test ``(G_px, G_xx^+, h_x)``, from
+    which :func:`standard_form_from_gram` recovers its initial state."""
+    S, r, yy, schur = 0.0, 0.0, 0.0, []
+    for g_pp, h_p, g_px, gi, h_x, y_rest in blocks:
+        S = S + g_pp - g_px @ gi @ g_px.T
+        r = r + h_p - g_px @ (gi @ h_x)
+        yy += y_rest
+        schur.append((g_px, gi, h_x))
+    return S, r, yy, schur
 
 
 def _node_transform(knots: np.ndarray, n: int) -> np.ndarray:
@@ -201,7 +202,8 @@ class BranchNormals:
     y_rest: float
 
     def with_feedthrough(self, mu_d: np.ndarray, y: np.ndarray):
-        """The blocks of :func:`_test_gram` for the regressors ``[phi_b, mu_d]``."""
+        """``(G_pp, h_p, G_px, G_xx^+, h_x, y.y - h_x G_xx^+ h_x)`` of the regressors ``[phi_b, mu_d]``
+        (column (k, j) = -filter_lam_k(mu_j), then the feed-through columns ``mu_d``)."""
         g_bd = self.phi_b.T @ mu_d
         g_pp = np.block([[self.g_bb, g_bd], [g_bd.T, mu_d.T @ mu_d]])
         h_p = np.concatenate([self.h_b, mu_d.T @ y])
@@ -220,15 +222,6 @@ def branch_normals(mu: np.ndarray, y: np.ndarray, lam: np.ndarray, filt: np.ndar
     h_x = xcol.T @ y
     return BranchNormals(phi_b, xcol, phi_b.T @ phi_b, phi_b.T @ y, phi_b.T @ xcol, gi, h_x,
                          float(y @ y - h_x @ gi @ h_x))
-
-
-def _test_gram(phi: np.ndarray, y: np.ndarray, lam: np.ndarray):
-    """One test's normal-equation blocks for regressors ``phi`` (N, p) with its free initial state:
-    ``(G_pp, h_p, G_px, G_xx^+, h_x, y.y - h_x G_xx^+ h_x)``."""
-    xcol = -(lam[None, :] ** np.arange(y.size)[:, None])  # x0 response (N, n)
-    gi = np.linalg.pinv(xcol.T @ xcol, rcond=1e-13, hermitian=True)
-    h_x = xcol.T @ y
-    return phi.T @ phi, phi.T @ y, phi.T @ xcol, gi, h_x, float(y @ y - h_x @ gi @ h_x)
 
 
 def standard_form_from_gram(
