@@ -178,6 +178,7 @@ class _Linearisation:
         u, sv, vt = np.linalg.svd(jac, full_matrices=False)
         keep = sv > 1e-9 * sv[0] if sv.size else sv > 0
         self.u, self.vt, self.sv = jnp.asarray(u[:, keep]), jnp.asarray(vt[keep]), jnp.asarray(sv[keep])
+        self._baselines: dict | None = None  # :meth:`baselines`, on first call
 
     def fit_effect(self, start: Effect, max_steps: int, project: bool = True):
         """``(effect, resistance step, predicted cost)``: the effect fitted to the projected residual
@@ -215,7 +216,7 @@ class _Linearisation:
         own step (:meth:`own_step`) and no effect, for fractions 0, 0.5 and 1: what each of a
         candidate's trials must beat, so that a score counts the effect's gain and not that of
         the refit of the resistances which comes with it.  Computed once, on first call."""
-        if getattr(self, "_baselines", None) is None:
+        if self._baselines is None:
             step = self.own_step()
             out = {0.0: (list(base_fit), list(base_held))}
             for fraction in (1.0, 0.5):

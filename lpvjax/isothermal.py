@@ -574,6 +574,10 @@ def identify_isothermal(
         notes=tuple(notes),
         soc_range=(min(float(p.z.min()) for p in data), max(float(p.z.max()) for p in data)),
     )
+    return IsothermalResult(model, rms_per_test_mv(model, data), tuple(t.source for t in tests), res)
+
+
+def rms_per_test_mv(model: IsothermalModel, data: Sequence[Prepared]) -> np.ndarray:
+    """Open-loop RMS error (mV) of ``model`` on each prepared test, from a zero state (one batched simulation)."""
     sims = lti_outputs(model.A, model.B, model.C, model.D, [p.mu for p in data])
-    rms = np.array([1e3 * np.sqrt(np.mean((y[:, 0] - p.y) ** 2)) for y, p in zip(sims, data)])
-    return IsothermalResult(model, rms, tuple(t.source for t in tests), res)
+    return np.array([1e3 * np.sqrt(np.mean((y[:, 0] - p.y) ** 2)) for y, p in zip(sims, data)])

@@ -21,8 +21,8 @@ from .coverage import KNOT_MARGIN, Coverage, excited_range, expand_knots, identi
 from .data import Test
 from .errors import DataError, ExcitationError, FitError, LpvjaxError, OrderError
 from .effects import ButlerVolmer, ExtendedModel
-from ._lti import lti_outputs
-from .isothermal import IdentifyOptions, IsothermalModel, IsothermalResult, identify_isothermal, prepare
+from .isothermal import (IdentifyOptions, IsothermalModel, IsothermalResult, Prepared, identify_isothermal, prepare,
+                         rms_per_test_mv)
 from .knot_search import Record, search_knots
 from .kinetics import effect_parameters, identify_kinetics, rms_mv
 from .model import LPVModel, check_temperatures, from_isothermal
@@ -305,14 +305,17 @@ def fit_campaign(
     else:
         common = order
     search_lines: tuple[str, ...] = ()
-    if knot_search and soc_knots is None and opt.physical:
-        results, knots, used, search_lines = _with_knot_search(results, {t: select(t) for t in temps}, ocv, knots,
-                                                               used, covered)
+    searching = knot_search and soc_knots is None and opt.physical
+    # the fit tests as identified (resampled, SoC, over-voltage), prepared once for both searches
+    data = ({t: [prepare(x, ocv, r.model.knots, r.model.dt_s) for x in select(t)] for t, r in results.items()}
+            if searching or (kinetics and opt.physical) else {})
+    if searching:
+        results, data, knots, used, search_lines = _with_knot_search(results, data, knots, used, covered)
         for line in search_lines:
             say(line)
     kin_report, fractions = "", None
     if kinetics:
-        results, fractions, kin_report = _with_kinetics(results, {t: select(t) for t in temps}, ocv, opt.physical)
+        results, fractions, kin_report = _with_kinetics(results, data, opt.physical)
         say(kin_report)
     iso, coverage = _on_campaign_knots([results[t] for t in temps], [used[t] for t in temps], knots,
                                        [covered[t] for t in temps], [thin[t] for t in temps])
@@ -328,41 +331,37 @@ def fit_campaign(
 
 
 def _with_knot_search(
-    results: dict[float, IsothermalResult], tests: dict[float, tuple[Test, ...]], ocv: OCVTable,
-    knots: np.ndarray, used: dict[float, np.ndarray], covered: dict[float, tuple[float, float]],
-) -> tuple[dict[float, IsothermalResult], np.ndarray, dict[float, np.ndarray], tuple[str, ...]]:
-    """The results on the knots :func:`lpvjax.knot_search.search_knots` adds (the same time constants),
-    with the campaign's knots, each temperature's and the search's report."""
-    records, lam = {}, {}
-    for t, r in results.items():
-        prepared = [prepare(x, ocv, r.model.knots, r.model.dt_s) for x in tests[t]]
-        records[t] = [Record(p.test.current_a, p.z, p.y) for p in prepared]
-        lam[t] = np.real(np.diag(np.asarray(r.model.A)))
+    results: dict[float, IsothermalResult], data: dict[float, list[Prepared]], knots: np.ndarray,
+    used: dict[float, np.ndarray], covered: dict[float, tuple[float, float]],
+) -> tuple[dict[float, IsothermalResult], dict[float, list[Prepared]], np.ndarray, dict[float, np.ndarray],
+           tuple[str, ...]]:
+    """The results on the knots :func:`lpvjax.knot_search.search_knots` adds (the same time constants), with
+    their prepared data, the campaign's knots, each temperature's and the search's report."""
+    records = {t: [Record(p.test.current_a, p.z, p.y) for p in ps] for t, ps in data.items()}
+    lam = {t: np.real(np.diag(np.asarray(r.model.A))) for t, r in results.items()}
     found = search_knots(records, lam, knots, used, covered)
-    out = dict(results)
+    out, prepared = dict(results), dict(data)
     for t, fit in found.fits.items():
         m, k = results[t].model, found.used[t]
         notes = m.notes + tuple(f"positive resistances (knot search): {line}" for line in fit.moved)
         new = IsothermalModel(m.temperature_c, m.dt_s, k, m.A, fit.B, m.C, fit.D, m.form, m.singular_values,
                               notes, m.soc_range)
-        mus = [scheduling_input(rec.current_a, rec.z, k) for rec in records[t]]
-        sims = lti_outputs(new.A, new.B, new.C, new.D, mus)
-        rms = np.array([1e3 * np.sqrt(np.mean((y[:, 0] - rec.y) ** 2)) for y, rec in zip(sims, records[t])])
-        out[t] = eqx.tree_at(lambda x: (x.model, x.rms_mv), results[t], (new, rms))
-    return out, found.knots, found.used, found.lines
+        prepared[t] = [Prepared(p.test, p.z, p.y, scheduling_input(p.test.current_a, p.z, k)) for p in data[t]]
+        out[t] = eqx.tree_at(lambda x: (x.model, x.rms_mv), results[t], (new, rms_per_test_mv(new, prepared[t])))
+    return out, prepared, found.knots, found.used, found.lines
 
 
 def _with_kinetics(
-    results: dict[float, IsothermalResult], tests: dict[float, tuple[Test, ...]], ocv: OCVTable, physical: bool,
+    results: dict[float, IsothermalResult], data: dict[float, list[Prepared]], physical: bool,
 ) -> tuple[dict[float, IsothermalResult], dict[float, float] | None, str]:
-    """The isothermal results with the Butler-Volmer search's models where it keeps them (:mod:`lpvjax.kinetics`).
+    """The isothermal results with the Butler-Volmer search's models where it keeps them (:mod:`lpvjax.kinetics`);
+    ``data`` are each temperature's fit tests prepared on its model's knots.
 
     Returns the results, the fractions by temperature (``None``: the plain models stand) and the report.
     """
     if not physical:
         return results, None, ("Butler-Volmer series resistance: not searched with physical=False (the plain "
                                "subspace result is kept as identified); the model stays linear in current")
-    data = {t: [prepare(x, ocv, r.model.knots, r.model.dt_s) for x in tests[t]] for t, r in results.items()}
     try:
         kin = identify_kinetics(data, {t: r.model for t, r in results.items()})
     except (LpvjaxError, np.linalg.LinAlgError, FloatingPointError, ValueError) as e:
