@@ -129,6 +129,27 @@ class _Temperature:
         return [r.y - y[:, 0] for r, y in zip(self.records, ys)]
 
 
+def _check_inputs(records, lam, used, covered) -> None:
+    """Every temperature in all four mappings, records of equal-length finite arrays, eigenvalues in (0, 1)."""
+    temps = set(records)
+    for name, other in (("lam", lam), ("used", used), ("covered", covered)):
+        if set(other) != temps:
+            raise LpvjaxError(f"search_knots: {name} has temperatures {sorted(other)}, records {sorted(temps)}; give "
+                              "every temperature in all four.")
+    for t, recs in records.items():
+        if not recs:
+            raise LpvjaxError(f"search_knots: no records at {t:g} degC; give its fit tests.")
+        for j, r in enumerate(recs):
+            arrays = [np.asarray(x, np.float64) for x in (r.current_a, r.z, r.y)]
+            if len({a.shape for a in arrays}) != 1 or arrays[0].ndim != 1 or not all(np.all(np.isfinite(a)) for a in arrays):
+                raise LpvjaxError(f"search_knots: record {j} at {t:g} degC needs current_a, z and y as finite 1-D "
+                                  "arrays of one length.")
+        lt = np.asarray(lam[t], np.float64)
+        if lt.ndim != 1 or lt.size == 0 or not np.all((lt > 0) & (lt < 1)):
+            raise LpvjaxError(f"search_knots: lam at {t:g} degC must hold eigenvalues in (0, 1) (an RC model), got "
+                              f"{np.round(lt, 6).tolist()!s:.80}.")
+
+
 def _candidates(knots: np.ndarray, covered: dict[float, tuple[float, float]], margin: float) -> list[float]:
     """Midpoints of the gaps of at least :data:`MIN_GAP` that some temperature's data identify."""
     out = []
@@ -165,6 +186,7 @@ def search_knots(
     """
     knots = np.asarray(knots, np.float64)
     temps = sorted(records)
+    _check_inputs(records, lam, used, covered)
     if max_added < 0 or not np.isfinite(criterion_margin):
         raise LpvjaxError(f"search_knots: max_added={max_added!r} must be >= 0 and criterion_margin="
                          f"{criterion_margin!r} finite.")

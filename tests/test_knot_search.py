@@ -64,6 +64,12 @@ def test_max_added_and_bad_settings():
         _search([rec], max_added=-1)
     with pytest.raises(LpvjaxError, match="criterion_margin"):
         _search([rec], criterion_margin=float("nan"))
+    with pytest.raises(LpvjaxError, match="lam has temperatures"):
+        search_knots({25.0: [rec]}, {5.0: LAM}, KNOTS, {25.0: KNOTS}, {25.0: (0.125, 0.9)})
+    with pytest.raises(LpvjaxError, match="record 0 at 25 degC"):
+        _search([Record(rec.current_a, rec.z[:-1], rec.y)])
+    with pytest.raises(LpvjaxError, match=r"eigenvalues in \(0, 1\)"):
+        search_knots({25.0: [rec]}, {25.0: np.array([1.2])}, KNOTS, {25.0: KNOTS}, {25.0: (0.125, 0.9)})
 
 
 def test_the_gram_of_every_channel_gives_the_same_fit_as_fit_standard_form():
