@@ -96,9 +96,15 @@ class _Test:
     normals: BranchNormals
 
     @classmethod
-    def of(cls, p: Prepared, model: IsothermalModel) -> _Test:
-        return cls(p.mu, p.y, p.z, np.asarray(p.test.current_a, np.float64), spline_design(p.z, model.knots),
-                   branch_normals(p.mu, p.y, np.real(np.diag(model.A))))
+    def of(cls, p: Prepared, model: IsothermalModel, normals: BranchNormals | None = None) -> _Test:
+        """``normals``: the test's branch blocks if the caller has them (on ``model``'s knots and poles)."""
+        if normals is None:
+            normals = branch_normals(p.mu, p.y, np.real(np.diag(model.A)))
+        elif normals.phi_b.shape != (p.y.size, model.order * p.mu.shape[1]):
+            raise LpvjaxError(f"identify_kinetics: normals of shape {normals.phi_b.shape} do not match a test of "
+                              f"{p.y.size} samples, {p.mu.shape[1]} channels and order {model.order}; give the "
+                              "blocks formed on the model's knots and poles, or none.")
+        return cls(p.mu, p.y, p.z, np.asarray(p.test.current_a, np.float64), spline_design(p.z, model.knots), normals)
 
 
 def feedthrough_input(p: Prepared, model: IsothermalModel, fraction: float) -> np.ndarray:
@@ -185,7 +191,8 @@ class KineticsFit:
 
 
 def identify_kinetics(data: Mapping[float, Sequence[Prepared]], models: Mapping[float, IsothermalModel],
-                      fractions: Sequence[float] = FRACTIONS, min_gain: float = MIN_GAIN) -> KineticsFit:
+                      fractions: Sequence[float] = FRACTIONS, min_gain: float = MIN_GAIN, *,
+                      normals: Mapping[float, Sequence[BranchNormals]] | None = None) -> KineticsFit:
     """Choose the Butler-Volmer fraction of R0 at every temperature, on the fit tests.
 
     ``data[T]`` are the prepared fit tests of temperature ``T`` and ``models[T]`` their plain
@@ -194,7 +201,9 @@ def identify_kinetics(data: Mapping[float, Sequence[Prepared]], models: Mapping[
     unimodal in ``f``: a plain equivalent circuit stops at the first); the lowest is that
     temperature's choice.  The choices are kept if, together, they pass the BIC against the
     plain model and lower the fit RMS over all temperatures by at least ``min_gain``
-    (relative).
+    (relative).  ``normals[T]``, optional, are each test's branch normal-equation blocks on the
+    model's knots and poles (:func:`lpvjax.physical.branch_normals`; the knot search has them),
+    so that they are not formed again.
     """
     for f in fractions:
         _check_fraction(f, "identify_kinetics: fractions contain")
@@ -211,7 +220,11 @@ def identify_kinetics(data: Mapping[float, Sequence[Prepared]], models: Mapping[
     n = sum(count.values())
     best_f, best_fit, plain, rms = {}, {}, {}, {}
     for T in temps:
-        cache = [_Test.of(p, models[T]) for p in data[T]]
+        given = None if normals is None else normals.get(T)
+        if given is not None and len(given) != len(data[T]):
+            raise LpvjaxError(f"identify_kinetics: {len(given)} normal-equation blocks at {T:g} degC for "
+                              f"{len(data[T])} tests; give one per test.")
+        cache = [_Test.of(p, models[T], None if given is None else given[j]) for j, p in enumerate(data[T])]
         plain[T] = _fit(models[T], cache, 0.0)
         tried = {0.0: plain[T]}
         for f in sorted(fractions):  # upward from f = 0 while the error falls (it is unimodal in f)

@@ -37,7 +37,7 @@ from ._lti import lti_outputs
 from ._stats import effective_samples
 from .coverage import KNOT_MARGIN, identifiable_knots
 from .errors import LpvjaxError
-from .physical import StandardFit, branch_normals, eliminate_initial_states, standard_form_from_gram
+from .physical import BranchNormals, StandardFit, branch_normals, eliminate_initial_states, standard_form_from_gram
 from .scheduling import scheduling_input
 
 #: Only gaps between knots at least this wide (SoC fraction) get a midpoint candidate.
@@ -68,6 +68,9 @@ class KnotSearch:
         used: per temperature, the knots of ``knots`` that its data identify.
         fits: per temperature whose knots changed, the standard-form fit on ``used`` (same
             time constants).
+        normals: per temperature, each record's branch normal-equation blocks on ``used``
+            (:func:`lpvjax.physical.branch_normals`), for a caller that refits the feed-through
+            (:func:`lpvjax.kinetics.identify_kinetics`).
         lines: one line per round for the fit's report: the best candidate, its gain and
             whether it was kept.
     """
@@ -77,6 +80,7 @@ class KnotSearch:
     used: dict[float, np.ndarray]
     fits: dict[float, StandardFit]
     lines: tuple[str, ...]
+    normals: dict[float, tuple[BranchNormals, ...]]
 
 
 class _Temperature:
@@ -98,21 +102,39 @@ class _Temperature:
         self.keys = keys
         hinge = np.asarray(keys, np.float64)  # channels: per direction the base current, then one hinge per key
 
+        self.normals = []
+
         def blocks(rec: Record):
             mu = scheduling_input(rec.current_a, rec.z, hinge)  # (N, 2 (len(keys) + 1)), direction-major
-            return branch_normals(mu, rec.y, self.lam).with_feedthrough(mu, rec.y)
+            self.normals.append(branch_normals(mu, rec.y, self.lam))
+            return self.normals[-1].with_feedthrough(mu, rec.y)
 
         self.S, self.r, self.yy, self.schur = eliminate_initial_states(blocks(rec) for rec in self.records)
 
-    def _columns(self, knots: np.ndarray) -> np.ndarray:
-        """Indices into the all-channel regressors of the knot set's columns, in
-        :func:`lpvjax.physical.fit_standard_form`'s order (gain-major, then direction, base, knots)."""
+    def _channels(self, knots: np.ndarray) -> list[int]:
+        """Indices of the knot set's scheduling channels among the all-channel ones (direction-major:
+        per direction the base current, then the knots' hinges)."""
         if any(float(k) not in self.keys for k in knots):
             self._build(sorted(set(self.keys) | {float(k) for k in knots}))
         g1 = len(self.keys) + 1
         local = [0] + [1 + self.keys.index(float(k)) for k in knots]
-        chans = [d * g1 + c for d in range(2) for c in local]
+        return [d * g1 + c for d in range(2) for c in local]
+
+    def _columns(self, knots: np.ndarray) -> np.ndarray:
+        """Indices into the all-channel regressors of the knot set's columns, in
+        :func:`lpvjax.physical.fit_standard_form`'s order (gain-major, then direction, base, knots)."""
+        chans = self._channels(knots)
+        g1 = len(self.keys) + 1
         return np.array([g * 2 * g1 + c for g in range(self.lam.size + 1) for c in chans])
+
+    def normals_on(self, knots: np.ndarray) -> tuple[BranchNormals, ...]:
+        """Each record's :func:`lpvjax.physical.branch_normals` on ``knots`` (principal sub-blocks of the
+        all-channel ones; the same to rounding as forming them on those knots' channels)."""
+        chans = self._channels(np.asarray(knots, np.float64))
+        m_all = 2 * (len(self.keys) + 1)
+        cols = np.array([k * m_all + c for k in range(self.lam.size) for c in chans])
+        return tuple(BranchNormals(b.phi_b[:, cols], b.xcol, b.g_bb[np.ix_(cols, cols)], b.h_b[cols], b.g_bx[cols],
+                                   b.gi, b.h_x, b.y_rest) for b in self.normals)
 
     def fit(self, knots: np.ndarray) -> StandardFit:
         """The standard-form fit on ``knots`` (the same as :func:`lpvjax.physical.fit_standard_form`)."""
@@ -233,4 +255,4 @@ def search_knots(
             if t in new_used:
                 used[t], fits[t] = new_used[t], new_fits[t]
                 changed[t] = new_fits[t]
-    return KnotSearch(knots, tuple(added), used, changed, tuple(lines))
+    return KnotSearch(knots, tuple(added), used, changed, tuple(lines), {t: state[t].normals_on(used[t]) for t in temps})

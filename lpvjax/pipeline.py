@@ -24,6 +24,7 @@ from .effects import ButlerVolmer, ExtendedModel
 from .isothermal import (IdentifyOptions, IsothermalModel, IsothermalResult, Prepared, identify_isothermal, prepare,
                          rms_per_test_mv)
 from .knot_search import Record, search_knots
+from .physical import BranchNormals
 from .kinetics import effect_parameters, identify_kinetics, rms_mv
 from .model import LPVModel, check_temperatures, from_isothermal
 from .ocv import OCVTable
@@ -309,13 +310,14 @@ def fit_campaign(
     # the fit tests as identified (resampled, SoC, over-voltage), prepared once for both searches
     data = ({t: [prepare(x, ocv, r.model.knots, r.model.dt_s) for x in select(t)] for t, r in results.items()}
             if searching or (kinetics and opt.physical) else {})
+    normals = None
     if searching:
-        results, data, knots, used, search_lines = _with_knot_search(results, data, knots, used, covered)
+        results, data, knots, used, search_lines, normals = _with_knot_search(results, data, knots, used, covered)
         for line in search_lines:
             say(line)
     kin_report, fractions = "", None
     if kinetics:
-        results, fractions, kin_report = _with_kinetics(results, data, opt.physical)
+        results, fractions, kin_report = _with_kinetics(results, data, opt.physical, normals)
         say(kin_report)
     iso, coverage = _on_campaign_knots([results[t] for t in temps], [used[t] for t in temps], knots,
                                        [covered[t] for t in temps], [thin[t] for t in temps])
@@ -334,9 +336,10 @@ def _with_knot_search(
     results: dict[float, IsothermalResult], data: dict[float, list[Prepared]], knots: np.ndarray,
     used: dict[float, np.ndarray], covered: dict[float, tuple[float, float]],
 ) -> tuple[dict[float, IsothermalResult], dict[float, list[Prepared]], np.ndarray, dict[float, np.ndarray],
-           tuple[str, ...]]:
+           tuple[str, ...], dict[float, tuple[BranchNormals, ...]]]:
     """The results on the knots :func:`lpvjax.knot_search.search_knots` adds (the same time constants), with
-    their prepared data, the campaign's knots, each temperature's and the search's report."""
+    their prepared data, the campaign's knots, each temperature's, the search's report and each fit
+    test's branch normal-equation blocks on its temperature's knots (for the Butler-Volmer search)."""
     records = {t: [Record(p.test.current_a, p.z, p.y) for p in ps] for t, ps in data.items()}
     lam = {t: np.real(np.diag(np.asarray(r.model.A))) for t, r in results.items()}
     found = search_knots(records, lam, knots, used, covered)
@@ -348,14 +351,16 @@ def _with_knot_search(
                               notes, m.soc_range)
         prepared[t] = [Prepared(p.test, p.z, p.y, scheduling_input(p.test.current_a, p.z, k)) for p in data[t]]
         out[t] = eqx.tree_at(lambda x: (x.model, x.rms_mv), results[t], (new, rms_per_test_mv(new, prepared[t])))
-    return out, prepared, found.knots, found.used, found.lines
+    return out, prepared, found.knots, found.used, found.lines, found.normals
 
 
 def _with_kinetics(
     results: dict[float, IsothermalResult], data: dict[float, list[Prepared]], physical: bool,
+    normals: dict[float, tuple[BranchNormals, ...]] | None = None,
 ) -> tuple[dict[float, IsothermalResult], dict[float, float] | None, str]:
     """The isothermal results with the Butler-Volmer search's models where it keeps them (:mod:`lpvjax.kinetics`);
-    ``data`` are each temperature's fit tests prepared on its model's knots.
+    ``data`` are each temperature's fit tests prepared on its model's knots (``normals``: their branch
+    blocks, if the knot search formed them).
 
     Returns the results, the fractions by temperature (``None``: the plain models stand) and the report.
     """
@@ -363,7 +368,7 @@ def _with_kinetics(
         return results, None, ("Butler-Volmer series resistance: not searched with physical=False (the plain "
                                "subspace result is kept as identified); the model stays linear in current")
     try:
-        kin = identify_kinetics(data, {t: r.model for t, r in results.items()})
+        kin = identify_kinetics(data, {t: r.model for t, r in results.items()}, normals=normals)
     except (LpvjaxError, np.linalg.LinAlgError, FloatingPointError, ValueError) as e:
         # the linear models stand: a search that cannot run must not cost the user the fit
         return results, None, (f"Butler-Volmer series resistance: the search failed ({type(e).__name__}: "

@@ -79,6 +79,8 @@ PE_COND_LIMIT = 1e12
 #: Ridge (relative to the largest eigenvalue) added to the input rows of a Gram that is not
 #: persistently exciting of order ``2 i`` although no two inputs are collinear at lag 0.
 PE_RIDGE = 1e-10
+#: Power iterations for ``lambda_max`` of the input Gram (:func:`_factor`).
+POWER_ITERATIONS = 10
 #: Relative singular-value cutoff for the row space of ``L22`` (QR fallback path).
 _RCOND_WP = 1e-10
 
@@ -159,7 +161,9 @@ def _factor(g, sumsq, n_total, j_total, *, b: int, m: int, l: int):
         w = guu @ v
         return w / jnp.linalg.norm(w)
 
-    v = lax.fori_loop(0, 30, power, jnp.ones(mu) / math.sqrt(mu))
+    # the estimate only gates a 1e10-1e12 condition test, so a Rayleigh quotient within a few
+    # per cent is ample: 10 iterations from the all-ones start (the lag-0 mode of smooth inputs)
+    v = lax.fori_loop(0, POWER_ITERATIONS, power, jnp.ones(mu) / math.sqrt(mu))
     lam_max = v @ (guu @ v)
     lfac = jnp.linalg.cholesky(gp)
     min_pivot = jnp.min(jnp.diagonal(lfac)[:mu] ** 2)

@@ -104,3 +104,34 @@ def test_branch_normals_reused_with_another_feedthrough_give_the_plain_fit():
         want = fit_standard_form(data, lam, KNOTS, feedthrough=feed)
         assert np.allclose(got.B, want.B, rtol=1e-9, atol=1e-13) and np.allclose(got.D, want.D, rtol=1e-9, atol=1e-13)
         assert np.allclose(got.x0, want.x0, rtol=1e-7, atol=1e-10) and got.sse == pytest.approx(want.sse, rel=1e-9)
+
+
+def test_the_searchs_normals_on_the_chosen_knots_are_those_formed_on_them():
+    """search_knots hands the Butler-Volmer search each record's branch blocks on the chosen knots, cut
+    from its all-channel ones; branch_normals on those knots' own channels is the oracle, and the
+    kinetics fit with either is the same."""
+    from lpvjax.isothermal import IsothermalModel, Prepared
+    from lpvjax.kinetics import identify_kinetics
+    from lpvjax.physical import branch_normals
+
+    recs = [_record(kink=0.45, seed=6), _record(kink=0.45, seed=7)]
+    found = _search(recs)
+    used = found.used[25.0]
+    assert np.any(np.isclose(used, 0.45)), found.lines  # the chosen set is not the given one
+    for rec, got in zip(recs, found.normals[25.0]):
+        want = branch_normals(scheduling_input(rec.current_a, rec.z, used), rec.y, LAM)
+        for name in ("phi_b", "xcol", "g_bb", "h_b", "g_bx", "gi", "h_x"):
+            a, b = getattr(got, name), getattr(want, name)
+            assert a.shape == b.shape and np.allclose(a, b, rtol=1e-10, atol=1e-14 * np.abs(b).max()), name
+        assert got.y_rest == pytest.approx(want.y_rest, rel=1e-10)
+    fit = found.fits[25.0]
+    model = IsothermalModel(25.0, DT_S, used, np.diag(LAM), fit.B, -np.ones((1, 1)), fit.D, "standard", np.ones(1), (), (0.1, 0.9))
+    from lpvjax.data import make_test
+
+    prepared = [Prepared(make_test(np.arange(r.z.size) * DT_S, r.current_a, 3.3 + r.y, temperature_c=25.0, initial_soc=0.9,
+                                   capacity_ah=CAPACITY_AH), r.z, r.y, scheduling_input(r.current_a, r.z, used)) for r in recs]
+    a = identify_kinetics({25.0: prepared}, {25.0: model}, fractions=(0.5,), min_gain=0.0)
+    b = identify_kinetics({25.0: prepared}, {25.0: model}, fractions=(0.5,), min_gain=0.0, normals=found.normals)
+    assert a.rms_mv[25.0] == pytest.approx(b.rms_mv[25.0], rel=1e-9) and a.fractions == b.fractions
+    with pytest.raises(LpvjaxError, match="normal-equation blocks at 25 degC"):
+        identify_kinetics({25.0: prepared}, {25.0: model}, normals={25.0: found.normals[25.0][:1]})
