@@ -3,6 +3,7 @@
 
     python benchmarks/holdout.py ../shared/data/plett_a123                 # time split 0.6, subspace only
     python benchmarks/holdout.py ../shared/data/plett_a123 --refine-steps 30
+    python benchmarks/holdout.py ../shared/data/plett_a123 --add-effect hysteresis   # "after repair"
     python benchmarks/holdout.py CAMPAIGN --loto                           # leave one temperature out
 
 Prints one row per test: RMS (mV) on the fitted first part and on the held-out rest
@@ -32,6 +33,8 @@ def main(argv=None) -> int:
     ap.add_argument("campaign")
     ap.add_argument("--fraction", type=float, default=0.6, help="fitted share of each test (default 0.6)")
     ap.add_argument("--refine-steps", type=int, default=0, help="refine on the fitted parts (default 0: subspace only)")
+    ap.add_argument("--add-effect", action="append", default=[], metavar="EFFECT",
+                    help="time split: add this effect (e.g. hysteresis) by a joint refit on the fitted parts")
     ap.add_argument("--loto", action="store_true", help="leave one temperature out instead of the time split")
     ap.add_argument("--markdown", action="store_true")
     args = ap.parse_args(argv)
@@ -45,7 +48,7 @@ def main(argv=None) -> int:
         if args.loto:
             rows = leave_one_temperature_out(c, progress=lambda m: print(m, file=sys.stderr))
         else:
-            rows, _ = time_split(c, args.fraction, refine_steps=args.refine_steps,
+            rows, _ = time_split(c, args.fraction, refine_steps=args.refine_steps, add_effects=args.add_effect,
                                  progress=lambda m: print(m, file=sys.stderr))
     print(f"{'loto' if args.loto else f'time split {args.fraction:g}'} in {time.time() - t0:.0f} s", file=sys.stderr)
     esc = "plett" in str(args.campaign).lower()

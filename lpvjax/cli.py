@@ -337,7 +337,10 @@ def _cmd_holdout(args) -> int:
         rows = leave_one_temperature_out(campaign, progress=_say)
     else:
         what = f"time split {args.time_split:g}"
-        rows, _ = time_split(campaign, args.time_split, refine_steps=args.refine_steps, progress=_say)
+        if args.add_effect:
+            what += f", {' + '.join(args.add_effect)} added on the fitted parts"
+        rows, _ = time_split(campaign, args.time_split, refine_steps=args.refine_steps, add_effects=args.add_effect,
+                             progress=_say)
     if args.json:
         doc = json_safe({"holdout": what, "tests": [r.as_dict() for r in rows]}, _HOLDOUT_REASONS)
         print(json.dumps(doc, indent=1, allow_nan=False))
@@ -373,9 +376,17 @@ def cmd_validate(args) -> int:
     from .pipeline import validate_campaign
     from .serialization import json_safe, load_model
 
-    if args.refine_steps and args.time_split is None:
-        raise DataError("lpvjax validate: --refine-steps applies only with --time-split (the parts a model is "
-                        "refined on); drop it or add --time-split F.")
+    if (args.refine_steps or args.add_effect) and args.time_split is None:
+        raise DataError("lpvjax validate: --refine-steps and --add-effect apply only with --time-split (the parts a "
+                        "model is refined on); drop them or add --time-split F.")
+    if args.add_effect:
+        from .effects import effect_class
+
+        for name in args.add_effect:  # an unknown name is a bad-input error before the campaign is read
+            try:
+                effect_class(name)
+            except LpvjaxError as e:
+                raise DataError(f"lpvjax validate: --add-effect: {e}") from None
     if args.time_split is not None or args.leave_one_temperature_out:
         return _cmd_holdout(args)
     if args.campaign is None:
@@ -888,6 +899,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="held-out check: for each interior temperature, fit on the others and score its tests")
     v.add_argument("--refine-steps", type=_at_least(0), default=0,
                    help="with --time-split: refine on the fitted parts for up to this many steps (default 0)")
+    v.add_argument("--add-effect", action="append", default=[], metavar="EFFECT",
+                   help="with --time-split: add this library effect (e.g. hysteresis; repeatable) by a joint refit "
+                        "on the fitted parts (diagnose's repair) before scoring the rest")
     v.add_argument("--json", action="store_true", help="print JSON instead of a table")
     v.add_argument("--extrapolate", action="store_true",
                    help="allow temperatures and SoC outside the model's identified range")

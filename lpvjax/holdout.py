@@ -20,13 +20,14 @@ from __future__ import annotations
 
 
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from .campaign import Campaign
 from .data import Test, make_test
+from .effects import effect_class
 from .errors import LpvjaxError
 from .pipeline import campaign_ocv, fit_campaign
 from .simulate import simulate
@@ -88,17 +89,25 @@ def time_split(
     fraction: float = 0.6,
     *,
     refine_steps: int = 0,
+    add_effects: Sequence[str] = (),
     progress: Callable[[str], None] | None = None,
     **fit_kwargs,
 ) -> tuple[list[HoldoutRow], object]:
     """Fit on the first ``fraction`` of every fit test, score each whole test's remainder.
 
     ``refine_steps > 0`` refines the subspace model on the same first parts
-    (:func:`lpvjax.refine`).  ``fit_kwargs`` go to :func:`~lpvjax.pipeline.fit_campaign`.
-    Returns the rows and the model.
+    (:func:`lpvjax.refine`).  ``add_effects`` names library effects
+    (:data:`lpvjax.effects.EFFECTS`) to add, in turn, by :func:`lpvjax.diagnose.repair` on the
+    same first parts (the base model and every effect refitted jointly): the held-out score of
+    a repaired model, where the repair saw none of the scored data.  ``fit_kwargs`` go to
+    :func:`~lpvjax.pipeline.fit_campaign`.  Returns the rows and the model.
     """
     if not 0.05 <= fraction <= 0.95:
         raise LpvjaxError(f"time_split: fraction = {fraction!r}; give the fitted share of each test in [0.05, 0.95].")
+    if isinstance(add_effects, str):
+        add_effects = (add_effects,)
+    for name in add_effects:
+        effect_class(name)  # an unknown name is an error before any fitting
     ocv = campaign_ocv(campaign)
     fit_tests = campaign.select(role="fit")
     heads = tuple(_head(t, fraction) for t in fit_tests)
@@ -112,6 +121,14 @@ def time_split(
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             model = refine(model, heads, ocv, max_steps=refine_steps).model
+    for name in add_effects:
+        from .diagnose import repair
+
+        if progress:
+            progress(f"adding {name} on the first {fraction:.0%} of each fit test (joint refit) ...")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            model = repair(model, heads, ocv, name).model
     rows = []
     for t, h in zip(fit_tests, heads):
         hh = trim(h, knee(h, ocv))

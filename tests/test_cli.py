@@ -233,7 +233,10 @@ def test_validate_time_split(small_campaign, tmp_path, capsys):
         main(["validate", "--time-split", "1.2", str(small_campaign)])
     assert e.value.code == 2 and "in [0.05, 0.95]" in capsys.readouterr().err
     assert main(["validate", "--leave-one-temperature-out", "--refine-steps", "5", str(small_campaign)]) == 2
-    assert "--refine-steps applies only with --time-split" in capsys.readouterr().err
+    assert "--refine-steps and --add-effect apply only with --time-split" in capsys.readouterr().err
+    assert main(["validate", "--time-split", "0.6", "--add-effect", "hysterisis", str(small_campaign)]) == 2
+    err = capsys.readouterr().err
+    assert "unknown effect 'hysterisis'" in err and "Did you mean 'hysteresis'?" in err
 
 
 def test_demo_end_to_end(tmp_path, capsys):

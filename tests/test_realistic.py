@@ -286,3 +286,25 @@ def test_linear_recurrence_constant_and_per_sample_coefficients_match_the_loop(r
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
     np.testing.assert_allclose(linear_recurrence(a, b, 0.0)[:, 1:], linear_recurrence(a, b, x0)[:, 1:] -
                                ab.cumprod(axis=1) * x0[:, None], rtol=0, atol=1e-12 * np.abs(ref).max())
+
+
+def test_time_split_with_an_effect_added_on_the_fitted_parts_predicts_the_rest_of_a_hysteretic_cell():
+    """A cell with LFP hysteresis (known truth): the plain model fitted on the first 60 % of each test
+    misses the hysteresis offset in the rest; adding ``hysteresis`` on the same first 60 % (repair,
+    joint refit) predicts the unseen rest better; an unknown effect name fails before any fitting."""
+    from lpvjax.holdout import time_split
+    from lpvjax.synthetic import Effects
+
+    c = lpvjax.synthetic.make_campaign((25.0,), validate_temperatures=(), effects=Effects.only("hysteresis"), seed=4,
+                                       dt_s=2.0, noise_std=1e-4)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plain, _ = time_split(c, 0.6, order=2, kinetics=False)
+        rep, model = time_split(c, 0.6, order=2, kinetics=False, add_effects=("hysteresis",))
+    assert [e.name for e in model.effects] == ["hysteresis"]
+    # the truth's own class: the fitted parts reach the 0.1 mV noise (5.8 mV without the effect), and
+    # the unseen rest, which reaches lower SoC, falls from about 32 to about 2.5 mV
+    assert rep[0].fit_rms_mv < 0.2 < plain[0].fit_rms_mv, (plain, rep)
+    assert rep[0].heldout_rms_mv < 0.25 * plain[0].heldout_rms_mv, (plain, rep)
+    with pytest.raises(LpvjaxError, match="unknown effect"):
+        time_split(c, 0.6, add_effects=("hysterisis",))
