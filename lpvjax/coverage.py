@@ -114,6 +114,8 @@ class Coverage:
         tied_nodes: SoC nodes whose resistances were borrowed from ``tied_to_c``.
         collinear: the knots of ``dropped`` that lie inside the data but with too few samples
             around them to tell their spline channels apart (the model is linear across them).
+        tie_rejected: why the borrowed shape was not kept (it fitted this temperature's own
+            tests worse than the constant extension, with the two RMS figures), or empty.
     """
 
     temperature_c: float
@@ -123,6 +125,7 @@ class Coverage:
     tied_to_c: float | None = None
     tied_nodes: tuple[float, ...] = ()
     collinear: tuple[float, ...] = ()
+    tie_rejected: str = ""
 
     def describe(self) -> str:
         """One line for the fit's report."""
@@ -153,7 +156,8 @@ class Coverage:
             parts.append(f"below SoC {first:g} the resistances take the SoC shape of {self.tied_to_c:g} degC "
                          f"at nodes {', '.join(f'{k:g}' for k in self.tied_nodes)}")
         elif below:
-            parts.append(f"the resistances are constant below SoC {first:g}")
+            parts.append(f"the resistances are constant below SoC {first:g}"
+                         + (f", since {self.tie_rejected}" if self.tie_rejected else ""))
         text += "; ".join(parts)
         return "; ".join(lines + [text + "). Simulating there is extrapolation."])
 

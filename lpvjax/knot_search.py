@@ -40,8 +40,9 @@ from .errors import LpvjaxError
 from .physical import BranchNormals, StandardFit, branch_normals, eliminate_initial_states, standard_form_from_gram
 from .scheduling import scheduling_input
 
-#: Only gaps between knots at least this wide (SoC fraction) get a midpoint candidate.
-MIN_GAP = 0.1 - 1e-9
+#: Only gaps between knots at least this wide (SoC fraction) get a midpoint candidate: after a knot
+#: is added in a 10 % gap, its two 5 % halves may take one more (where the resistances bend fastest).
+MIN_GAP = 0.05 - 1e-9
 #: At most this many knots are added.
 MAX_ADDED = 3
 #: The margin by which a knot must lower the information criterion (as :mod:`lpvjax.diagnose`'s default).

@@ -9,6 +9,7 @@ isothermal models into an :class:`~lpvjax.model.LPVModel`;
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 from collections.abc import Callable, Sequence
 
@@ -321,6 +322,10 @@ def fit_campaign(
         say(kin_report)
     iso, coverage = _on_campaign_knots([results[t] for t in temps], [used[t] for t in temps], knots,
                                        [covered[t] for t in temps], [thin[t] for t in temps])
+    if opt.physical:
+        iso, coverage = _ties_that_fit(iso, coverage, [results[t].model for t in temps], knots, data, fractions,
+                                       lambda t: [prepare(x, ocv, results[t].model.knots, results[t].model.dt_s)
+                                                  for x in select(t)])
     for c in coverage:
         if c.dropped:
             say(c.describe())
@@ -412,6 +417,54 @@ def _on_campaign_knots(
     )
     iso = tuple(eqx.tree_at(lambda x: x.model, r, m) for r, m in zip(results, models))
     return iso, coverage
+
+
+#: A borrowed SoC shape below a temperature's data (:func:`lpvjax.coverage.tie_uncovered`) is kept unless it
+#: raises that temperature's own fit RMS by more than this fraction over the constant extension.
+TIE_TOLERANCE = 0.02
+
+
+def _ties_that_fit(
+    iso: Sequence[IsothermalResult], coverage: Sequence[Coverage], own: Sequence[IsothermalModel], knots: np.ndarray,
+    data: dict[float, list[Prepared]], fractions: dict[float, float] | None,
+    prepare_tests: Callable[[float], list[Prepared]],
+) -> tuple[tuple[IsothermalResult, ...], tuple[Coverage, ...]]:
+    """Undo each tie below a temperature's data that fits that temperature's own fit tests worse.
+
+    A temperature's data often reach below the SoC range where both directions were exercised
+    (discharge-only samples on the approach to the knee).  Its isothermal model extends its
+    lowest used knot's resistances as constants there, and that extension was fitted to those
+    samples; the shape borrowed from another temperature is an assumption about SoC the
+    temperature has not seen, and where it has seen it, its own samples decide.  Where the
+    borrowed shape raises the open-loop RMS of the temperature's fit tests (from rest, the
+    Butler-Volmer fraction included) by more than :data:`TIE_TOLERANCE`, the constant extension
+    stays and the coverage line says so, with both figures; a temperature with no samples below
+    its lowest knot keeps the tie (it costs nothing there).  ``own`` are the isothermal models before the ties,
+    ``data`` the prepared fit tests where the searches formed them (``prepare_tests(T)`` makes
+    them otherwise).
+    """
+    iso, coverage = list(iso), list(coverage)
+    for a, (r, c, m0) in enumerate(zip(iso, coverage, own)):
+        if c.tied_to_c is None:
+            continue
+        temp = float(r.model.temperature_c)
+        tests = data.get(temp) or prepare_tests(temp)
+        frac = 0.0 if fractions is None else float(fractions.get(temp, 0.0))
+        untied = expand_knots(m0, knots)
+
+        def total_rms(model: IsothermalModel) -> float:
+            on = [Prepared(p.test, p.z, p.y, scheduling_input(p.test.current_a, p.z, model.knots)) for p in tests]
+            per = rms_mv(on, model, frac)
+            n = np.array([p.y.size for p in tests], np.float64)
+            return float(np.sqrt(np.sum(n * per**2) / np.sum(n)))
+
+        tied_rms, plain_rms = total_rms(r.model), total_rms(untied)
+        if tied_rms > (1.0 + TIE_TOLERANCE) * plain_rms:
+            why = (f"the SoC shape of {c.tied_to_c:g} degC there fitted this temperature's own fit tests worse: "
+                   f"{tied_rms:.3g} mV RMS against {plain_rms:.3g} mV")
+            iso[a] = eqx.tree_at(lambda x: x.model, r, untied)
+            coverage[a] = dataclasses.replace(c, tied_to_c=None, tied_nodes=(), tie_rejected=why)
+    return tuple(iso), tuple(coverage)
 
 
 #: R0 rising with temperature by more than this factor between neighbouring temperatures is suspicious.

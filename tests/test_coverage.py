@@ -1,5 +1,7 @@
 """SoC coverage that shrinks with temperature: per-temperature knots, tied below the data."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -156,3 +158,46 @@ def test_branches_below_the_data_follow_the_donors_branch_sum():
     ratio = (0.03 + 0.01) / (1e-4 + 0.04)  # the donor's branch sum, node 0.2 over node 0.3
     assert np.allclose(rk[:, :, 0], np.array([[0.02], [0.05]]) * ratio)
     assert np.allclose(rk[:, :, 1:], _node_values(cold)[1][:, :, 1:])  # at and above the data: unchanged
+
+
+def test_a_borrowed_shape_that_fits_the_temperatures_own_samples_worse_is_undone():
+    """A temperature identified on knots 0.5-0.8 whose tests reach SoC 0.1: its own fit extends the
+    resistances at SoC 0.5 as constants below, fitted to its samples there.  A borrowed shape that
+    changes nothing on them is kept; the shape of a model fitted on knots down to 0.2, and the same
+    made 4 x steeper, fit those samples worse than the constants fitted to them (by more than
+    TIE_TOLERANCE) and are undone, with both figures in the coverage line.  (Where a temperature has
+    no samples below its lowest knot the tie costs nothing and stays: test_cold_temperature_with_half_the_soc_range.)"""
+    from lpvjax.coverage import Coverage, tie_uncovered
+    from lpvjax.isothermal import prepare
+    from lpvjax.pipeline import TIE_TOLERANCE, _ties_that_fit, campaign_ocv
+
+    c = make_campaign(temperatures=(25.0,), seed=12, validate_temperatures=())
+    own_knots, wide_knots = np.array([0.5, 0.6, 0.7, 0.8]), np.array([0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8])
+    narrow = fit_campaign(c, order=2, soc_knots=own_knots.tolist(), kinetics=False, knot_search=False).isothermal[0]
+    wide = fit_campaign(c, order=2, soc_knots=wide_knots.tolist(), kinetics=False, knot_search=False).isothermal[0].model
+    data = {25.0: [prepare(t, campaign_ocv(c), own_knots, narrow.model.dt_s) for t in c.select(role="fit")]}
+    cov = Coverage(25.0, (0.1, 0.9), tuple(own_knots), (0.2, 0.3, 0.4), 25.0, (0.2, 0.3, 0.4))
+    flat = expand_knots(narrow.model, wide_knots)
+
+    def check(donor):
+        [tied, _], _ = tie_uncovered([flat, donor], [own_knots, wide_knots])
+        r = eqx.tree_at(lambda x: x.model, narrow, tied)
+
+        def unused(temp):
+            raise AssertionError("the prepared data are given")
+
+        (out,), (out_cov,) = _ties_that_fit([r], [cov], [narrow.model], wide_knots, data, None, unused)
+        return tied, out, out_cov
+
+    tied, out, out_cov = check(flat)  # the donor's own shape is flat below 0.5: the tie changes nothing
+    assert out_cov == cov and np.allclose(out.model.D, tied.D)
+    r0, rk = wide.resistance_coefficients()
+    for donor in (wide, wide.with_resistance_coefficients(r0 * np.array([4.0, 4.0, 4.0, 1, 1, 1, 1, 1]), rk)):
+        tied, out, out_cov = check(donor)
+        assert not np.allclose(tied.D, flat.D)  # the tie did change the model below 0.5
+        assert out_cov.tied_to_c is None and out_cov.tied_nodes == () and np.allclose(out.model.D, flat.D)
+        line = out_cov.describe()
+        assert ("constant below SoC 0.5, since the SoC shape of 25 degC there fitted this temperature's own fit "
+                "tests worse:") in line, line
+        worse, plain = (float(x) for x in re.search(r"worse: ([0-9.]+) mV RMS against ([0-9.]+) mV", line).groups())
+        assert worse > (1 + TIE_TOLERANCE) * plain, line
