@@ -387,6 +387,8 @@ def cmd_validate(args) -> int:
                 effect_class(name)
             except LpvjaxError as e:
                 raise DataError(f"lpvjax validate: --add-effect: {e}") from None
+        if len(set(args.add_effect)) < len(args.add_effect):
+            raise DataError("lpvjax validate: --add-effect names an effect more than once; give each effect once.")
     if args.time_split is not None or args.leave_one_temperature_out:
         return _cmd_holdout(args)
     if args.campaign is None:

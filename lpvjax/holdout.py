@@ -27,6 +27,7 @@ import numpy as np
 
 from .campaign import Campaign
 from .data import Test, make_test
+from .diagnose import repair
 from .effects import effect_class
 from .errors import LpvjaxError
 from .pipeline import campaign_ocv, fit_campaign
@@ -108,6 +109,10 @@ def time_split(
         add_effects = (add_effects,)
     for name in add_effects:
         effect_class(name)  # an unknown name is an error before any fitting
+    twice = sorted({n for n in add_effects if list(add_effects).count(n) > 1})
+    if twice:
+        raise LpvjaxError(f"time_split: add_effects names {', '.join(map(repr, twice))} more than once; give each "
+                          "effect once.")
     ocv = campaign_ocv(campaign)
     fit_tests = campaign.select(role="fit")
     heads = tuple(_head(t, fraction) for t in fit_tests)
@@ -122,8 +127,6 @@ def time_split(
             warnings.simplefilter("ignore")
             model = refine(model, heads, ocv, max_steps=refine_steps).model
     for name in add_effects:
-        from .diagnose import repair
-
         if progress:
             progress(f"adding {name} on the first {fraction:.0%} of each fit test (joint refit) ...")
         with warnings.catch_warnings():

@@ -320,12 +320,13 @@ def fit_campaign(
     if kinetics:
         results, fractions, kin_report = _with_kinetics(results, data, opt.physical, normals)
         say(kin_report)
+    def fit_tests_at(t: float) -> list[Prepared]:
+        """Temperature ``t``'s fit tests as identified (prepared here where no search prepared them)."""
+        return data.get(t) or [prepare(x, ocv, results[t].model.knots, results[t].model.dt_s) for x in select(t)]
+
     iso, coverage = _on_campaign_knots([results[t] for t in temps], [used[t] for t in temps], knots,
-                                       [covered[t] for t in temps], [thin[t] for t in temps])
-    if opt.physical:
-        iso, coverage = _ties_that_fit(iso, coverage, [results[t].model for t in temps], knots, data, fractions,
-                                       lambda t: [prepare(x, ocv, results[t].model.knots, results[t].model.dt_s)
-                                                  for x in select(t)])
+                                       [covered[t] for t in temps], [thin[t] for t in temps],
+                                       fit_tests_at if opt.physical else None, fractions)
     for c in coverage:
         if c.dropped:
             say(c.describe())
@@ -405,17 +406,22 @@ def _check_some_temperature_identifies(knots: np.ndarray, used: dict, covered: d
 def _on_campaign_knots(
     results: Sequence[IsothermalResult], used: Sequence[np.ndarray], knots: np.ndarray,
     covered: Sequence[tuple[float, float]], thin: Sequence[tuple[float, ...]],
+    fit_tests: Callable[[float], Sequence[Prepared]] | None = None, fractions: dict[float, float] | None = None,
 ) -> tuple[tuple[IsothermalResult, ...], tuple[Coverage, ...]]:
     """Every isothermal model written on the campaign ``knots``, tied below its data (:mod:`lpvjax.coverage`);
-    ``thin[a]`` are the knots temperature ``a`` dropped because its data left their channels collinear."""
-    models = [expand_knots(r.model, knots) for r in results]
-    models, ties = tie_uncovered(models, used)
+    ``thin[a]`` are the knots temperature ``a`` dropped because its data left their channels collinear.
+    With ``fit_tests`` (a temperature's prepared fit tests) and the Butler-Volmer ``fractions``, a tie
+    that fits its temperature's own tests worse is undone (:func:`_ties_that_fit`)."""
+    expanded = [expand_knots(r.model, knots) for r in results]
+    models, ties = tie_uncovered(expanded, used)
     coverage = tuple(
         Coverage(float(r.model.temperature_c), (float(c[0]), float(c[1])), tuple(float(k) for k in u),
                  tuple(float(k) for k in knots if not np.any(np.isclose(u, k))), tied_to, nodes, tuple(th))
         for r, u, c, (tied_to, nodes), th in zip(results, used, covered, ties, thin)
     )
     iso = tuple(eqx.tree_at(lambda x: x.model, r, m) for r, m in zip(results, models))
+    if fit_tests is not None:
+        iso, coverage = _ties_that_fit(iso, coverage, expanded, fit_tests, fractions)
     return iso, coverage
 
 
@@ -425,9 +431,8 @@ TIE_TOLERANCE = 0.02
 
 
 def _ties_that_fit(
-    iso: Sequence[IsothermalResult], coverage: Sequence[Coverage], own: Sequence[IsothermalModel], knots: np.ndarray,
-    data: dict[float, list[Prepared]], fractions: dict[float, float] | None,
-    prepare_tests: Callable[[float], list[Prepared]],
+    iso: Sequence[IsothermalResult], coverage: Sequence[Coverage], untied: Sequence[IsothermalModel],
+    fit_tests: Callable[[float], Sequence[Prepared]], fractions: dict[float, float] | None,
 ) -> tuple[tuple[IsothermalResult, ...], tuple[Coverage, ...]]:
     """Undo each tie below a temperature's data that fits that temperature's own fit tests worse.
 
@@ -439,30 +444,27 @@ def _ties_that_fit(
     borrowed shape raises the open-loop RMS of the temperature's fit tests (from rest, the
     Butler-Volmer fraction included) by more than :data:`TIE_TOLERANCE`, the constant extension
     stays and the coverage line says so, with both figures; a temperature with no samples below
-    its lowest knot keeps the tie (it costs nothing there).  ``own`` are the isothermal models before the ties,
-    ``data`` the prepared fit tests where the searches formed them (``prepare_tests(T)`` makes
-    them otherwise).
+    its lowest knot keeps the tie (it costs nothing there).  ``untied`` are the models on the
+    campaign knots before the ties; ``fit_tests(T)`` gives temperature ``T``'s prepared fit tests.
     """
     iso, coverage = list(iso), list(coverage)
-    for a, (r, c, m0) in enumerate(zip(iso, coverage, own)):
+    for a, (r, c, plain) in enumerate(zip(iso, coverage, untied)):
         if c.tied_to_c is None:
             continue
         temp = float(r.model.temperature_c)
-        tests = data.get(temp) or prepare_tests(temp)
         frac = 0.0 if fractions is None else float(fractions.get(temp, 0.0))
-        untied = expand_knots(m0, knots)
+        # both models are on the campaign knots: one scheduling input per test serves both
+        on = [Prepared(p.test, p.z, p.y, scheduling_input(p.test.current_a, p.z, plain.knots)) for p in fit_tests(temp)]
+        n = np.array([p.y.size for p in on], np.float64)
 
         def total_rms(model: IsothermalModel) -> float:
-            on = [Prepared(p.test, p.z, p.y, scheduling_input(p.test.current_a, p.z, model.knots)) for p in tests]
-            per = rms_mv(on, model, frac)
-            n = np.array([p.y.size for p in tests], np.float64)
-            return float(np.sqrt(np.sum(n * per**2) / np.sum(n)))
+            return float(np.sqrt(np.sum(n * rms_mv(on, model, frac) ** 2) / np.sum(n)))
 
-        tied_rms, plain_rms = total_rms(r.model), total_rms(untied)
+        tied_rms, plain_rms = total_rms(r.model), total_rms(plain)
         if tied_rms > (1.0 + TIE_TOLERANCE) * plain_rms:
             why = (f"the SoC shape of {c.tied_to_c:g} degC there fitted this temperature's own fit tests worse: "
                    f"{tied_rms:.3g} mV RMS against {plain_rms:.3g} mV")
-            iso[a] = eqx.tree_at(lambda x: x.model, r, untied)
+            iso[a] = eqx.tree_at(lambda x: x.model, r, plain)
             coverage[a] = dataclasses.replace(c, tied_to_c=None, tied_nodes=(), tie_rejected=why)
     return tuple(iso), tuple(coverage)
 

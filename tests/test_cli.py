@@ -237,6 +237,9 @@ def test_validate_time_split(small_campaign, tmp_path, capsys):
     assert main(["validate", "--time-split", "0.6", "--add-effect", "hysterisis", str(small_campaign)]) == 2
     err = capsys.readouterr().err
     assert "unknown effect 'hysterisis'" in err and "Did you mean 'hysteresis'?" in err
+    assert main(["validate", "--time-split", "0.6", "--add-effect", "hysteresis", "--add-effect", "hysteresis",
+                 str(small_campaign)]) == 2
+    assert "more than once" in capsys.readouterr().err
 
 
 def test_demo_end_to_end(tmp_path, capsys):

@@ -183,10 +183,7 @@ def test_a_borrowed_shape_that_fits_the_temperatures_own_samples_worse_is_undone
         [tied, _], _ = tie_uncovered([flat, donor], [own_knots, wide_knots])
         r = eqx.tree_at(lambda x: x.model, narrow, tied)
 
-        def unused(temp):
-            raise AssertionError("the prepared data are given")
-
-        (out,), (out_cov,) = _ties_that_fit([r], [cov], [narrow.model], wide_knots, data, None, unused)
+        (out,), (out_cov,) = _ties_that_fit([r], [cov], [flat], data.__getitem__, None)
         return tied, out, out_cov
 
     tied, out, out_cov = check(flat)  # the donor's own shape is flat below 0.5: the tie changes nothing

@@ -308,3 +308,5 @@ def test_time_split_with_an_effect_added_on_the_fitted_parts_predicts_the_rest_o
     assert rep[0].heldout_rms_mv < 0.25 * plain[0].heldout_rms_mv, (plain, rep)
     with pytest.raises(LpvjaxError, match="unknown effect"):
         time_split(c, 0.6, add_effects=("hysterisis",))
+    with pytest.raises(LpvjaxError, match="more than once"):
+        time_split(c, 0.6, add_effects=("hysteresis", "hysteresis"))
