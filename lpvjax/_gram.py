@@ -111,11 +111,12 @@ def stream(step, carry, arrays, seg_len: int, overlap: int, n: int):
 # --------------------------------------------------------------------------------------------
 
 
-@partial(jax.jit, static_argnames=("b", "cs"))
+@partial(jax.jit, static_argnames=("b", "cs"), donate_argnums=0)
 def lag_segment(acc, u_buf, y_buf, n_chunks, *, b: int, cs: int):
     """Add one segment's block products ``P0 = sum Z[s] Z[s]^T``, ``P1 = sum Z[s] Z[s+1]^T``.
 
-    ``acc`` is ``(2, r, r)`` (``P0``, ``P1``), ``r = b (m + l)``, interleaved order; the segment
+    ``acc`` is ``(2, r, r)`` (``P0``, ``P1``), ``r = b (m + l)``, interleaved order, and is
+    donated (its buffer becomes the result's: the caller must not use it again); the segment
     buffers hold ``nbk * b + b`` samples (the last ``b`` overlap the next segment); only the
     first ``n_chunks`` chunks of ``cs`` blocks are visited (the rest is padding).
     """
@@ -166,13 +167,11 @@ def _edge_hankel(edge, b: int, front: bool):
 
 
 @partial(jax.jit, static_argnames=("b",))
-def experiment_gram(acc, head, tail, g_in, *, b: int):
-    """Exact Gram ``H H^T`` of one experiment (interleaved order), added to ``g_in``, and its
-    lag-0 product.
+def experiment_gram(acc, head, tail, *, b: int):
+    """Exact Gram ``H H^T`` of one experiment (interleaved order) and its lag-0 product.
 
     ``acc`` = stacked ``(P0, P1)`` over the whole record, ``head = w[0:b-1]``,
-    ``tail = w[N-b+1:N]`` (``(b-1, d)`` each), ``g_in`` the Gram of earlier experiments (zero
-    for the first).  Returns ``(g_in + G, L0)`` with ``G`` of shape ``(b d, b d)`` and
+    ``tail = w[N-b+1:N]`` (``(b-1, d)`` each).  Returns ``(G, L0)`` with ``G`` of shape ``(b d, b d)`` and
     ``L0 = sum_{t<N} w[t] w[t]^T`` (``d x d``, whole record).
 
     With ``w`` zero outside the record, the sum of ``h_t h_t^T`` over every window that overlaps
@@ -193,7 +192,7 @@ def experiment_gram(acc, head, tail, g_in, *, b: int):
     ht = _edge_hankel(tail, b, front=False)
     edges = jnp.concatenate([hh, ht], axis=1)  # (b d, 2b - 2)
     g = toep.transpose(0, 2, 1, 3).reshape(b * d, b * d) - edges @ edges.T
-    return g_in + g, lag[0]
+    return g, lag[0]
 
 
 @partial(jax.jit, static_argnames=("b", "cq"))

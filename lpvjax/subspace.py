@@ -129,6 +129,27 @@ def _perm_slicot(b: int, m: int, l: int) -> np.ndarray:
     )
 
 
+def _to_core_order(x, axis: int, *, b: int, m: int, l: int):
+    """``jnp.take(x, _perm_core(b // 2, m, l), axis)`` by four slices and one concatenation.
+
+    The interleaved axis is ``(b, m + l)`` (time lag major); ``U_f``, ``U_p``, ``Y_p``,
+    ``Y_f`` are contiguous slices of it, so the reordering is copies, not an XLA gather (on
+    the CPU a gather of a ``1520 x 1520`` Gram costs more than the copies by about 3x).
+    """
+    i = b // 2
+    shape = x.shape
+    x = x.reshape(shape[:axis] + (b, m + l) + shape[axis + 1:])
+
+    def part(lags: slice, chans: slice):
+        idx = [slice(None)] * x.ndim
+        idx[axis], idx[axis + 1] = lags, chans
+        return x[tuple(idx)].reshape(shape[:axis] + (-1,) + shape[axis + 1:])
+
+    future, past, inputs, outputs = slice(i, b), slice(0, i), slice(0, m), slice(m, m + l)
+    return jnp.concatenate([part(future, inputs), part(past, inputs), part(past, outputs),
+                            part(future, outputs)], axis=axis)
+
+
 # --------------------------------------------------------------------------------------------
 # jitted stages
 # --------------------------------------------------------------------------------------------
@@ -139,9 +160,11 @@ def _factor(g, sumsq, n_total, j_total, *, b: int, m: int, l: int):
     """Scale the summed Gram by channel RMS, divide by ``j``, reorder, factor.
 
     Returns ``(gp, lfac, pe, rms)``: the scaled Gram in ``[U_f; U_p; Y_p; Y_f]`` order, its
-    Cholesky factor (NaN if not positive definite), ``pe = (lambda_max, min pivot)`` of the
-    input part ``G_UU`` (power iteration; smallest Cholesky pivot ``L_kk^2`` of the leading
-    ``G_UU`` block, an upper bound of ``lambda_min``) and the channel RMS values (data units).
+    Cholesky factor (NaN if not positive definite), ``pe = (lambda_max, min pivot, gp finite)``:
+    the first two of the input part ``G_UU`` (power iteration; smallest Cholesky pivot
+    ``L_kk^2`` of the leading ``G_UU`` block, an upper bound of ``lambda_min``), the last 1.0
+    where every entry of ``gp`` is finite (the host reads ``gp`` only when something is
+    wrong), and the channel RMS values (data units).
 
     Only one LAPACK call per jitted program: jaxlib's CPU LAPACK is OpenBLAS, and two
     independent LAPACK calls that XLA runs concurrently contend badly for OpenBLAS threads.
@@ -151,8 +174,7 @@ def _factor(g, sumsq, n_total, j_total, *, b: int, m: int, l: int):
     safe = jnp.where(rms > 0, rms, 1.0)
     sc = jnp.tile(safe, b)
     gs = g / jnp.outer(sc, sc) / j_total
-    perm = _perm_core(i, m, l)
-    gp = gs[perm][:, perm]
+    gp = _to_core_order(_to_core_order(gs, 0, b=b, m=m, l=l), 1, b=b, m=m, l=l)
     gp = 0.5 * (gp + gp.T)
     mu = 2 * m * i
     guu = gp[:mu, :mu]
@@ -165,9 +187,9 @@ def _factor(g, sumsq, n_total, j_total, *, b: int, m: int, l: int):
     # per cent is ample: 10 iterations from the all-ones start (the lag-0 mode of smooth inputs)
     v = lax.fori_loop(0, POWER_ITERATIONS, power, jnp.ones(mu) / math.sqrt(mu))
     lam_max = v @ (guu @ v)
-    lfac = jnp.linalg.cholesky(gp)
+    lfac = lax.linalg.cholesky(gp, symmetrize_input=False)  # gp is symmetric already
     min_pivot = jnp.min(jnp.diagonal(lfac)[:mu] ** 2)
-    return gp, lfac, jnp.stack([lam_max, min_pivot]), rms
+    return gp, lfac, jnp.stack([lam_max, min_pivot, jnp.isfinite(gp).all().astype(gp.dtype)]), rms
 
 
 @partial(jax.jit, static_argnames=("i", "m", "l", "project"))
@@ -407,7 +429,8 @@ def _collinear_message(gp: np.ndarray, eig: np.ndarray, i: int, m: int) -> str:
 
 def _experiment_gram_host(u: np.ndarray, y: np.ndarray, b: int, g_acc=None):
     """``(g_acc + G, L0)``: raw Gram ``G`` (interleaved order) of one experiment added to
-    ``g_acc`` (zero if ``None``) and its lag-0 product ``L0`` (jax arrays).
+    ``g_acc`` (zero if ``None``) and its lag-0 product ``L0``.  A sum of experiments is added
+    on the host, so no compiled program depends on how many there are.
 
     Every jitted shape here depends on ``(m, l, b)`` only, never on the record length.
     """
@@ -415,8 +438,6 @@ def _experiment_gram_host(u: np.ndarray, y: np.ndarray, b: int, g_acc=None):
     l = y.shape[1]
     r = b * (m + l)
     nbk, cs = _gram.gram_plan(b)
-    if g_acc is None:
-        g_acc = jnp.zeros((r, r))
 
     def step(acc, bufs, nv):
         n_blocks = -(-nv // b)  # ceil(nv / b) blocks hold data
@@ -425,7 +446,8 @@ def _experiment_gram_host(u: np.ndarray, y: np.ndarray, b: int, g_acc=None):
     acc = _gram.stream(step, jnp.zeros((2, r, r)), [u, y], nbk * b, b, n_e)
     head = np.concatenate([u[: b - 1], y[: b - 1]], axis=1)
     tail = np.concatenate([u[n_e - b + 1:], y[n_e - b + 1:]], axis=1)
-    return _gram.experiment_gram(acc, head, tail, g_acc, b=b)
+    g, lag0 = _gram.experiment_gram(acc, head, tail, b=b)
+    return (g if g_acc is None else np.add(g_acc, g)), lag0
 
 
 def _qr_lfactor(us, ys, i: int, rms: np.ndarray, j_total: int) -> jax.Array:
@@ -793,15 +815,15 @@ def _projection(inputs, outputs, block_rows, method, regularise, order) -> Proje
             + ("input cannot be identified" if a < m else "output carries no information")
             + ")"
         )
-    gp_np = np.asarray(gp)
-    if not np.isfinite(gp_np).all():
+    lam_max, min_pivot, gp_finite = (float(v) for v in np.asarray(pe))
+    if not gp_finite:
         raise SubspaceError(
             "non-finite values in the scaled Gram matrix although the data are finite: the "
             "data probably span too many orders of magnitude; rescale the channels"
         )
-    lam_max, min_pivot = (float(v) for v in np.asarray(pe))
     ridge = 0.0
     if not (min_pivot > lam_max / PE_COND_LIMIT):  # cheap test; confirm with eigenvalues
+        gp_np = np.asarray(gp)
         eig = np.linalg.eigvalsh(gp_np[: 2 * m * i, : 2 * m * i])
         if not (eig[0] > eig[-1] / PE_COND_LIMIT):
             # inputs collinear at lag 0 (the same samples) cannot be told apart by any horizon:

@@ -615,3 +615,14 @@ def test_noise_floor_order_rule():
     flat = np.full(10, 0.5)
     flat[0] = 1.0
     assert choose_order(flat, rule="noise-floor", max_order=4) == 1
+
+
+@pytest.mark.parametrize("b,m,l", [(8, 3, 1), (6, 2, 2), (2, 1, 1)])
+def test_core_order_by_slices_is_the_core_permutation(b, m, l):
+    """``_to_core_order`` (slices and a concatenation) reorders like indexing with ``_perm_core``."""
+    r = b * (m + l)
+    x = np.random.default_rng(b + m + l).normal(size=(r, r + 1, r))
+    perm = S._perm_core(b // 2, m, l)
+    for axis in (0, 2):
+        got = np.asarray(S._to_core_order(x, axis, b=b, m=m, l=l))
+        np.testing.assert_array_equal(got, np.take(x, perm, axis=axis))
