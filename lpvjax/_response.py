@@ -114,12 +114,17 @@ def to_params(model: LPVModel | ExtendedModel, n_tests: int, warn: list[str] | N
 def to_model(params: RefineParams, template: LPVModel | ExtendedModel) -> LPVModel | ExtendedModel:
     """The model of ``params`` (grid, knots and interpolation from ``template``); extended if it has effects."""
     template, _ = split_model(template)
+    if isinstance(params.log_r, jax.core.Tracer):
+        r, r0 = (nodes_to_coef(jnp.exp(x), template.knots) for x in (params.log_r, params.log_r0))
+    else:  # concrete parameters: on the host (eager jax ops would compile a program each)
+        knots = np.asarray(template.knots)
+        r, r0 = (jnp.asarray(nodes_to_coef(np.exp(np.asarray(x)), knots)) for x in (params.log_r, params.log_r0))
     base = LPVModel(
         template.temperatures_c,
         template.knots,
         params.log_tau,
-        nodes_to_coef(jnp.exp(params.log_r), template.knots),
-        nodes_to_coef(jnp.exp(params.log_r0), template.knots),
+        r,
+        r0,
         template.interpolation,
         template.soc_range,
     )

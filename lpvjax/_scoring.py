@@ -173,11 +173,12 @@ class _Linearisation:
         free, prob = make_problem(self.params, self.batch, ocv, free_spec=spec)
         self.free_r, self.prob_r = free, prob
         flat, self.unravel = ravel_pytree(free)
-        self.flat = flat
+        # host algebra in numpy: each eager jax op would compile a program for its shapes
+        self.flat = np.asarray(flat)
         jac = np.asarray(_jacobian(flat, self.unravel, prob))
         u, sv, vt = np.linalg.svd(jac, full_matrices=False)
         keep = sv > 1e-9 * sv[0] if sv.size else sv > 0
-        self.u, self.vt, self.sv = jnp.asarray(u[:, keep]), jnp.asarray(vt[keep]), jnp.asarray(sv[keep])
+        self.u, self.vt, self.sv = u[:, keep], vt[keep], sv[keep]
         self._baselines: dict | None = None  # :meth:`baselines`, on first call
 
     def fit_effect(self, start: Effect, max_steps: int, project: bool = True):
@@ -188,19 +189,19 @@ class _Linearisation:
                                   free_effects=[False] * len(self.effects) + [True])
         x, unravel = ravel_pytree(free)
         with single_thread_lapack():
-            u = self.u if project else jnp.zeros_like(self.u)  # same shapes: no new compile
+            u = self.u if project else np.zeros_like(self.u)  # same shapes: no new compile
             x, cost, (uw,) = _small_lm(lambda v: _projected_normal(v, unravel, prob, u), np.asarray(x), max_steps)
         fitted = eqx.combine(unravel(jnp.asarray(x)), prob.frozen)
         if not project:
-            return fitted.effects[-1], jnp.zeros(self.flat.shape), cost
-        step = -(self.vt.T @ (jnp.asarray(uw) / self.sv))
+            return fitted.effects[-1], np.zeros(self.flat.shape), cost
+        step = -(self.vt.T @ (np.asarray(uw) / self.sv))
         return fitted.effects[-1], step, cost
 
     def model_with(self, effect: Effect | None, step, fraction: float):
         """The model after ``fraction`` of the resistance step (``R (1 + fraction d)``, at least
         ``R / 10``), with ``effect`` added (none when ``None``)."""
-        factor = jnp.maximum(1.0 + fraction * step, 0.1)
-        moved = eqx.combine(self.unravel(self.flat + jnp.log(factor)), self.prob_r.frozen)
+        factor = np.maximum(1.0 + fraction * np.asarray(step), 0.1)
+        moved = eqx.combine(self.unravel(self.flat + np.log(factor)), self.prob_r.frozen)
         if effect is not None:
             moved = eqx.tree_at(lambda p: p.effects, moved, tuple(moved.effects) + (effect,))
         return to_model(moved, self.model)
@@ -208,7 +209,7 @@ class _Linearisation:
     def own_step(self):
         """The resistances' own Gauss-Newton step on the base residual, with no effect added:
         ``d = -V S^-1 U^T w`` (``w`` the refinement residual at the model)."""
-        w = problem_residuals(self.unravel(self.flat), self.prob_r)
+        w = np.asarray(_residuals(self.flat, self.unravel, self.prob_r))
         return -(self.vt.T @ ((self.u.T @ w) / self.sv))
 
     def baselines(self, fit: Sequence[Test], held: Sequence[Test], base_fit, base_held) -> dict:
@@ -223,6 +224,12 @@ class _Linearisation:
                 out[fraction] = residuals_split(self.model_with(None, step, fraction), fit, held, self.ocv)
             self._baselines = out
         return self._baselines
+
+
+@eqx.filter_jit
+def _residuals(flat, unravel, prob):
+    """The refinement residuals at ``flat`` (compiled: called eagerly, every op would compile)."""
+    return problem_residuals(unravel(flat), prob)
 
 
 @eqx.filter_jit

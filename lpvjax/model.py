@@ -33,7 +33,7 @@ from .data import first_out_of_range
 from .errors import LpvjaxError
 from .isothermal import IsothermalModel, equivalent_circuit
 from .scheduling import node_matrix as node_matrix  # re-export: it lived here
-from .scheduling import spline_design
+from .scheduling import _namespace, spline_design
 
 
 class LPVModel(eqx.Module):
@@ -97,16 +97,22 @@ INTERPOLATIONS = ("arrhenius", "linear")
 
 
 def coef_to_nodes(coef: Array, knots: Array) -> Array:
-    """Spline coefficients (..., s+1) -> values at the nodes (knots and SoC 1), (..., s+1)."""
-    nodes = jnp.concatenate([knots, jnp.ones(1)])
-    return coef[..., :1] + jnp.sum(coef[..., None, 1:] * jnp.maximum(nodes[:, None] - knots[None, :], 0.0), -1)
+    """Spline coefficients (..., s+1) -> values at the nodes (knots and SoC 1), (..., s+1).
+
+    numpy in, numpy out (no device program per shape); JAX for JAX arrays and tracers."""
+    xp = _namespace(coef, knots)
+    nodes = xp.concatenate([knots, xp.ones(1)])
+    return coef[..., :1] + xp.sum(coef[..., None, 1:] * xp.maximum(nodes[:, None] - knots[None, :], 0.0), -1)
 
 
 def nodes_to_coef(values: Array, knots: Array) -> Array:
-    """Values at the nodes (..., s+1) -> spline coefficients (inverse of :func:`coef_to_nodes`)."""
-    nodes = jnp.concatenate([knots, jnp.ones(1)])
-    slopes = jnp.diff(values, axis=-1) / jnp.diff(nodes)
-    return jnp.concatenate([values[..., :1], slopes[..., :1], jnp.diff(slopes, axis=-1)], axis=-1)
+    """Values at the nodes (..., s+1) -> spline coefficients (inverse of :func:`coef_to_nodes`).
+
+    numpy in, numpy out; JAX for JAX arrays and tracers."""
+    xp = _namespace(values, knots)
+    nodes = xp.concatenate([knots, xp.ones(1)])
+    slopes = xp.diff(values, axis=-1) / xp.diff(nodes)
+    return xp.concatenate([values[..., :1], slopes[..., :1], xp.diff(slopes, axis=-1)], axis=-1)
 
 
 def node_weights(knots: ArrayLike, soc: float) -> tuple[float, ...]:
