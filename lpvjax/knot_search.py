@@ -37,7 +37,8 @@ from ._lti import lti_outputs
 from ._stats import effective_samples
 from .coverage import KNOT_MARGIN, identifiable_knots
 from .errors import LpvjaxError
-from .physical import BranchNormals, StandardFit, branch_normals, eliminate_initial_states, standard_form_from_gram
+from .physical import (BranchNormals, StandardFit, branch_filter, branch_normals, eliminate_initial_states,
+                       standard_form_from_gram)
 from .scheduling import scheduling_input
 
 #: Only gaps between knots at least this wide (SoC fraction) get a midpoint candidate: after a knot
@@ -97,20 +98,33 @@ class _Temperature:
 
     def __init__(self, records: Sequence[Record], lam: np.ndarray, keys: Sequence[float]):
         self.records, self.lam = list(records), np.asarray(lam, np.float64)
+        # per record, each channel's branch filters (n, 2 directions, N), keyed by its hinge (None:
+        # the base current): a channel's filters do not depend on the others, so the knots that a
+        # later round adds cost only their own channels' filtering
+        self._filters: list[dict[float | None, np.ndarray]] = [{} for _ in self.records]
         self._build(sorted({float(k) for k in keys}))
 
     def _build(self, keys: list[float]) -> None:
         self.keys = keys
         hinge = np.asarray(keys, np.float64)  # channels: per direction the base current, then one hinge per key
+        names: list[float | None] = [None, *keys]
+        g1 = len(names)
 
         self.normals = []
 
-        def blocks(rec: Record):
+        def blocks(rec: Record, cache: dict[float | None, np.ndarray]):
             mu = scheduling_input(rec.current_a, rec.z, hinge)  # (N, 2 (len(keys) + 1)), direction-major
-            self.normals.append(branch_normals(mu, rec.y, self.lam))
+            new = [c for c, k in enumerate(names) if k not in cache]
+            if new:
+                f = branch_filter(mu[:, [d * g1 + c for d in range(2) for c in new]], self.lam)
+                for j, c in enumerate(new):
+                    cache[names[c]] = f[:, [j, len(new) + j]]
+            filt = np.concatenate([cache[k][:, d:d + 1] for d in range(2) for k in names], axis=1)
+            self.normals.append(branch_normals(mu, rec.y, self.lam, filt))
             return self.normals[-1].with_feedthrough(mu, rec.y)
 
-        self.S, self.r, self.yy, self.schur = eliminate_initial_states(blocks(rec) for rec in self.records)
+        self.S, self.r, self.yy, self.schur = eliminate_initial_states(
+            blocks(rec, cache) for rec, cache in zip(self.records, self._filters))
 
     def _channels(self, knots: np.ndarray) -> list[int]:
         """Indices of the knot set's scheduling channels among the all-channel ones (direction-major:

@@ -83,7 +83,8 @@ def nnls_gram(S: np.ndarray, r: np.ndarray, max_iter: int | None = None) -> np.n
 
     ``S`` symmetric positive (semi)definite (p, p), ``r`` (p,); the normal
     equations of a least-squares problem.  Exact at convergence (the KKT
-    conditions hold to rounding).
+    conditions hold to rounding).  Started from the unconstrained minimiser's positive
+    variables (a few bounds active, as in the standard-form fits: a few solves, not ``p``).
     """
     p = r.size
     passive = np.zeros(p, bool)
@@ -96,6 +97,17 @@ def nnls_gram(S: np.ndarray, r: np.ndarray, max_iter: int | None = None) -> np.n
         z[idx] = np.linalg.lstsq(S[np.ix_(idx, idx)], r[idx], rcond=1e-13)[0]
         return z
 
+    # warm start: the passive set of the unconstrained minimiser, less every variable that is not
+    # positive on it (re-solved after each drop), a feasible point optimal on its passive set
+    # from which the loop below goes on; usually the solution itself, one or two solves instead
+    # of one per positive variable.  The KKT test below still ends the loop: the same minimiser
+    passive = solve(np.ones(p, bool)) > 0
+    while passive.any():
+        z = solve(passive)
+        if np.all(z[passive] > 0):
+            w = z
+            break
+        passive &= z > 0
     for _ in range(max_iter or 3 * p):
         grad = r - S @ w
         cand = ~passive & (grad > tol)

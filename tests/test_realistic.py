@@ -22,12 +22,22 @@ from lpvjax.trim import knee, trim
 
 
 def test_nnls_gram_matches_scipy(rng):
+    """Random right-hand sides (about half the bounds active) and solutions that are mostly
+    positive with a few bounds active (the standard-form fits: the warm start's case)."""
     from scipy.optimize import nnls
 
     for _ in range(10):
         a = rng.standard_normal((80, 15))
         b = rng.standard_normal(80)
         np.testing.assert_allclose(nnls_gram(a.T @ a, a.T @ b), nnls(a, b)[0], atol=1e-9)
+    for _ in range(20):
+        a = rng.standard_normal((150, 60))
+        x = rng.uniform(0.1, 1.0, 60)
+        x[rng.choice(60, 6, replace=False)] *= -1.0
+        b = a @ x + 0.05 * rng.standard_normal(150)
+        want = nnls(a, b)[0]
+        assert 0 < np.sum(want == 0) < 20
+        np.testing.assert_allclose(nnls_gram(a.T @ a, a.T @ b), want, atol=1e-9)
 
 
 def test_bound_eigenvalues_reports_what_moved():
