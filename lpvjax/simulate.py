@@ -135,9 +135,12 @@ def simulate(
     n = z.shape[0]
     dt, cur, zz, tt = (_pad(a, edge) for a, edge in (
         (sample_periods(test.time_s), 1.0), (test.current_a, 0.0), (z, z[-1]), (temp, temp[-1])))
+    # the temperatures were checked on the host above (the same rule as the traced check), so the
+    # compiled program runs without its error callback: one with a callback is never kept in the
+    # persistent compilation cache
     y, xs = _lpv_overvoltage_jit(
         model, jnp.asarray(dt), jnp.asarray(cur), jnp.asarray(zz), jnp.asarray(tt) if use_measured_temperature
-        else jnp.asarray(float(test.temperature_c)), x0, extrapolate=extrapolate,
+        else jnp.asarray(float(test.temperature_c)), x0, extrapolate=True,
     )
     if isinstance(y, jax.core.Tracer):  # differentiated through: slice in the trace
         y, xs = y[:n], xs[:n]

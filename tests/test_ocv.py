@@ -43,6 +43,11 @@ def test_out_of_range_is_error_even_under_jit(table):
         jax.block_until_ready(f(1.2, 10.0))
     with pytest.raises(Exception, match="outside the table's temperature range"):
         jax.block_until_ready(f(0.5, 30.0))
+    # on the host (concrete arrays) the same rule, the first point outside named
+    with pytest.raises(DataError, match=r"outside the table's SoC range \[0, 1\] \(point 1: 1.2; 1 points.*extrapolate=True"):
+        table(np.array([0.5, 1.2]), 10.0)
+    with pytest.raises(DataError, match=r"outside the table's temperature range .*point 0: 30 degC"):
+        table(0.5, np.array([30.0, 10.0]))
     # explicit opt-in extends the end segments linearly
     assert float(table(1.1, 0.0, extrapolate=True)) == pytest.approx(3.6 + 0.1 * 0.8)
     assert float(table(0.5, 30.0, extrapolate=True)) == pytest.approx(3.35)
