@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 import time
 import warnings
@@ -114,11 +115,20 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--campaign", help="campaign folder (default: the synthetic demo campaign)")
     ap.add_argument("--refine-steps", type=int, default=0, help="also refine, this many LM steps")
+    ap.add_argument("--warm-repeats", type=int, default=1,
+                    help="warm passes (the table shows the fastest, by total; with more than one, "
+                         "fit_campaign's min and median are printed too)")
     args = ap.parse_args(argv)
     rows = {}
-    for which in ("cold", "warm"):
+    warm = []
+    for which in ["cold"] + ["warm"] * max(1, args.warm_repeats):
         total = one_pass(args)
-        rows[which] = (total, dict(seconds), dict(calls), dict(compiles))
+        row = (total, dict(seconds), dict(calls), dict(compiles))
+        if which == "cold":
+            rows["cold"] = row
+        else:
+            warm.append(row)
+    rows["warm"] = min(warm, key=lambda r: r[0])
     labels = [s[0] for s in STAGES] + (["refine"] if args.refine_steps else []) + ["(outside the stages)"]
     print(f"{'stage':38s} {'calls':>5s} {'cold s':>8s} {'cold compiles':>13s} {'warm s':>8s} {'warm compiles':>13s}")
     for lab in labels:
@@ -129,6 +139,9 @@ def main(argv=None) -> int:
             print(f"{lab:38s} {n:5d} {c_s:8.2f} {c_c:13d} {w_s:8.2f} {w_c:13d}")
     print(f"{'total (inclusive stages overlap)':38s} {'':5s} {rows['cold'][0]:8.2f} {sum(rows['cold'][3].values()):13d} "
           f"{rows['warm'][0]:8.2f} {sum(rows['warm'][3].values()):13d}")
+    if len(warm) > 1:
+        fits = sorted(r[1].get("fit_campaign", 0.0) for r in warm)
+        print(f"fit_campaign over {len(warm)} warm passes: min {fits[0]:.2f} s, median {statistics.median(fits):.2f} s")
     print(f"load average: {os.getloadavg()[0]:.2f} (1 min), {os.cpu_count()} cores", file=sys.stderr)
     return 0
 
