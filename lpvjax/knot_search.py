@@ -98,33 +98,38 @@ class _Temperature:
 
     def __init__(self, records: Sequence[Record], lam: np.ndarray, keys: Sequence[float]):
         self.records, self.lam = list(records), np.asarray(lam, np.float64)
-        # per record, each channel's branch filters (n, 2 directions, N), keyed by its hinge (None:
-        # the base current): a channel's filters do not depend on the others, so the knots that a
-        # later round adds cost only their own channels' filtering
-        self._filters: list[dict[float | None, np.ndarray]] = [{} for _ in self.records]
+        self.keys: list[float] = []
+        self.normals: list[BranchNormals] = []
         self._build(sorted({float(k) for k in keys}))
 
     def _build(self, keys: list[float]) -> None:
-        self.keys = keys
-        hinge = np.asarray(keys, np.float64)  # channels: per direction the base current, then one hinge per key
-        names: list[float | None] = [None, *keys]
-        g1 = len(names)
+        # a channel's branch filters do not depend on the other channels: on a rebuild (a later
+        # round's knots) the channels formed before are taken from the previous regressors and
+        # only the new ones are filtered
+        names: list[float | None] = [None, *keys]  # None: the base current, then one hinge per key
+        old_names: list[float | None] = [None, *self.keys] if self.normals else []
+        previous, g1, g1_old = self.normals, len(names), len(old_names)
+        n = self.lam.size
+        self.keys, self.normals = keys, []
+        hinge = np.asarray(keys, np.float64)
 
-        self.normals = []
-
-        def blocks(rec: Record, cache: dict[float | None, np.ndarray]):
+        def blocks(e: int, rec: Record):
             mu = scheduling_input(rec.current_a, rec.z, hinge)  # (N, 2 (len(keys) + 1)), direction-major
-            new = [c for c, k in enumerate(names) if k not in cache]
+            filt = np.empty((n, 2 * g1, rec.y.size))
+            new = [c for c, k in enumerate(names) if k not in old_names]
             if new:
-                f = branch_filter(mu[:, [d * g1 + c for d in range(2) for c in new]], self.lam)
-                for j, c in enumerate(new):
-                    cache[names[c]] = f[:, [j, len(new) + j]]
-            filt = np.concatenate([cache[k][:, d:d + 1] for d in range(2) for k in names], axis=1)
+                cols = [d * g1 + c for d in range(2) for c in new]
+                filt[:, cols] = branch_filter(mu[:, cols], self.lam)
+            for c, k in enumerate(names):
+                if k in old_names:
+                    for d in range(2):
+                        j = d * g1_old + old_names.index(k)  # phi_b's column (k, j) = -filter_k(mu_j)
+                        filt[:, d * g1 + c] = -previous[e].phi_b[:, np.arange(n) * 2 * g1_old + j].T
             self.normals.append(branch_normals(mu, rec.y, self.lam, filt))
             return self.normals[-1].with_feedthrough(mu, rec.y)
 
         self.S, self.r, self.yy, self.schur = eliminate_initial_states(
-            blocks(rec, cache) for rec, cache in zip(self.records, self._filters))
+            blocks(e, rec) for e, rec in enumerate(self.records))
 
     def _channels(self, knots: np.ndarray) -> list[int]:
         """Indices of the knot set's scheduling channels among the all-channel ones (direction-major:

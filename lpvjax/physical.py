@@ -100,7 +100,8 @@ def nnls_gram(S: np.ndarray, r: np.ndarray, max_iter: int | None = None) -> np.n
     # warm start: the passive set of the unconstrained minimiser, less every variable that is not
     # positive on it (re-solved after each drop), a feasible point optimal on its passive set
     # from which the loop below goes on; usually the solution itself, one or two solves instead
-    # of one per positive variable.  The KKT test below still ends the loop: the same minimiser
+    # of one per positive variable.  The KKT test below still ends the loop, so the minimiser
+    # is the same as from a cold start
     passive = solve(np.ones(p, bool)) > 0
     while passive.any():
         z = solve(passive)
