@@ -17,6 +17,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from ._lapack_threads import single_thread_lapack
 from .campaign import Campaign
 from .coverage import KNOT_MARGIN, Coverage, excited_range, expand_knots, identifiable_knots, tie_uncovered
 from .data import Test
@@ -175,6 +176,7 @@ class CampaignFit(eqx.Module):
     knot_search: tuple[str, ...] = eqx.field(static=True, default=())
 
 
+@single_thread_lapack()  # the host fits' small matrices: see lpvjax._lapack_threads
 def fit_campaign(
     campaign: Campaign,
     *,
