@@ -68,6 +68,12 @@ def main(argv=None) -> int:
                     "temporary folder)")
     ap.add_argument("--repeats", type=int, default=1, help="pairs of runs, each with its own empty cache")
     args = ap.parse_args(argv)
+    if args.repeats < 1:
+        ap.error(f"--repeats {args.repeats}: give a whole number >= 1")
+    if args.campaign is not None and args.command == "demo":
+        ap.error("--campaign does not apply to --command demo (the demo writes its own campaign)")
+    if args.campaign is not None and not (Path(args.campaign) / "campaign.json").is_file():
+        ap.error(f"--campaign {args.campaign}: no campaign.json there; give a campaign folder")
     with tempfile.TemporaryDirectory(prefix="lpvjax-bench-cache-") as tmp:
         tmp = Path(tmp)
         campaign = args.campaign

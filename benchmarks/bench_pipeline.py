@@ -111,17 +111,24 @@ def one_pass(args):
     return time.perf_counter() - t0
 
 
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a whole number >= 1")
+    return value
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--campaign", help="campaign folder (default: the synthetic demo campaign)")
     ap.add_argument("--refine-steps", type=int, default=0, help="also refine, this many LM steps")
-    ap.add_argument("--warm-repeats", type=int, default=1,
+    ap.add_argument("--warm-repeats", type=_positive, default=1,
                     help="warm passes (the table shows the fastest, by total; with more than one, "
                          "fit_campaign's min and median are printed too)")
     args = ap.parse_args(argv)
     rows = {}
     warm = []
-    for which in ["cold"] + ["warm"] * max(1, args.warm_repeats):
+    for which in ["cold"] + ["warm"] * args.warm_repeats:
         total = one_pass(args)
         row = (total, dict(seconds), dict(calls), dict(compiles))
         if which == "cold":

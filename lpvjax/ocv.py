@@ -196,31 +196,13 @@ def _evaluate_padded(table: OCVTable, z, temperature_c, extrapolate: bool, deriv
     shape, n = z.shape, z.size
     if n == 0:
         return jnp.zeros(shape)
-    if not extrapolate:
-        _check_in_table(table, z.ravel(), temp.ravel())
+    check_coverage(table, z.ravel(), temp.ravel(), extrapolate=extrapolate, source="OCV evaluation")
     total = -(-n // _PAD) * _PAD
     zf, tf = (np.concatenate([a.ravel(), np.full(total - n, a.ravel()[0])]) for a in (z, temp))
-    # checked above, so the program needs no error callback (one that has one is never kept in
+    # checked above (the traced check's rule), so the program needs no error callback (one that has one is never kept in
     # the persistent compilation cache); cut the padding on the host: an eager slice of a device
     # array compiles once per length
     return jnp.asarray(np.asarray(_evaluate(table, zf, tf, True, derivative))[:n].reshape(shape))
-
-
-def _check_in_table(table: OCVTable, z: np.ndarray, temp: np.ndarray) -> None:
-    """Host form of :func:`_evaluate`'s range checks (the same rule), naming the first point outside."""
-    s, tg = np.asarray(table.soc), np.asarray(table.temperature_c)
-    if (out := first_out_of_range(z, s[0], s[-1])) is not None:
-        k, count = out
-        raise DataError(
-            f"OCV evaluated at a SoC outside the table's SoC range [{s[0]:g}, {s[-1]:g}] (point {k}: "
-            f"{z[k]:.6g}; {count} points outside); extend the table, check the coulomb counting, or pass "
-            "extrapolate=True to extend the end segments linearly.")
-    if tg.size > 1 and (out := first_out_of_range(temp, tg[0], tg[-1])) is not None:
-        k, count = out
-        raise DataError(
-            f"OCV evaluated at a temperature outside the table's temperature range [{tg[0]:g}, {tg[-1]:g}] "
-            f"degC (point {k}: {temp[k]:.6g} degC; {count} points outside); add a table at that temperature "
-            "or pass extrapolate=True to extend it linearly in temperature.")
 
 
 @eqx.filter_jit

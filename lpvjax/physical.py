@@ -78,13 +78,14 @@ def bound_eigenvalues(
     return new, tuple(notes)
 
 
-def nnls_gram(S: np.ndarray, r: np.ndarray, max_iter: int | None = None) -> np.ndarray:
+def nnls_gram(S: np.ndarray, r: np.ndarray, max_iter: int | None = None, start: np.ndarray | None = None) -> np.ndarray:
     """Minimise ``0.5 w^T S w - r^T w`` subject to ``w >= 0`` (Lawson-Hanson active set).
 
     ``S`` symmetric positive (semi)definite (p, p), ``r`` (p,); the normal
     equations of a least-squares problem.  Exact at convergence (the KKT
     conditions hold to rounding).  Started from the unconstrained minimiser's positive
-    variables (a few bounds active, as in the standard-form fits: a few solves, not ``p``).
+    variables (a few bounds active, as in the standard-form fits: a few solves, not ``p``);
+    ``start``, a boolean mask of them, saves that solve for a caller that has it.
     """
     p = r.size
     passive = np.zeros(p, bool)
@@ -102,7 +103,7 @@ def nnls_gram(S: np.ndarray, r: np.ndarray, max_iter: int | None = None) -> np.n
     # from which the loop below goes on; usually the solution itself, one or two solves instead
     # of one per positive variable.  The KKT test below still ends the loop, so the minimiser
     # is the same as from a cold start
-    passive = solve(np.ones(p, bool)) > 0
+    passive = (solve(np.ones(p, bool)) > 0) if start is None else np.array(start, bool)
     while passive.any():
         z = solve(passive)
         if np.all(z[passive] > 0):
@@ -277,7 +278,8 @@ def standard_form_from_gram(
         moved: tuple[str, ...] = ()
     else:
         # w = floor + u, u >= 0
-        u = nnls_gram(Sw / np.outer(sc, sc), (rw - Sw @ floor) / sc) / sc
+        # the shifted problem's unconstrained minimiser is w_free - floor: its positive variables start the NNLS
+        u = nnls_gram(Sw / np.outer(sc, sc), (rw - Sw @ floor) / sc, start=w_free > floor) / sc
         w = floor + u
         names = node_names or [f"{x:g}" for x in np.concatenate([knots, [1.0]])]
         lines = []

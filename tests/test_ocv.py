@@ -44,9 +44,9 @@ def test_out_of_range_is_error_even_under_jit(table):
     with pytest.raises(Exception, match="outside the table's temperature range"):
         jax.block_until_ready(f(0.5, 30.0))
     # on the host (concrete arrays) the same rule, the first point outside named
-    with pytest.raises(DataError, match=r"outside the table's SoC range \[0, 1\] \(point 1: 1.2; 1 points.*extrapolate=True"):
+    with pytest.raises(DataError, match=r"sample 1: SoC 1.2000 is outside the OCV table's SoC range \[0, 1\] \(1 samples\).*extrapolate=True"):
         table(np.array([0.5, 1.2]), 10.0)
-    with pytest.raises(DataError, match=r"outside the table's temperature range .*point 0: 30 degC"):
+    with pytest.raises(DataError, match=r"sample 0: temperature 30 degC is outside the OCV table's range \[0, 20\]"):
         table(0.5, np.array([30.0, 10.0]))
     # explicit opt-in extends the end segments linearly
     assert float(table(1.1, 0.0, extrapolate=True)) == pytest.approx(3.6 + 0.1 * 0.8)
