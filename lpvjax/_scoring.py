@@ -180,11 +180,17 @@ class _Linearisation:
         keep = sv > 1e-9 * sv[0] if sv.size else sv > 0
         self.u, self.vt, self.sv = u[:, keep], vt[keep], sv[keep]
         self._baselines: dict | None = None  # :meth:`baselines`, on first call
+        self._own: np.ndarray | None = None  # :meth:`own_step`, on first call
 
-    def fit_effect(self, start: Effect, max_steps: int, project: bool = True):
+    def fit_effect(self, start: Effect, max_steps: int, project: bool = True, base: RefineParams | None = None):
         """``(effect, resistance step, predicted cost)``: the effect fitted to the projected residual
-        (to the raw residual, with a zero step, when not ``project``)."""
-        params = eqx.tree_at(lambda p: p.effects, self.params, self.params.effects + (start,))
+        (to the raw residual, with a zero step, when not ``project``).  ``base`` (only without
+        ``project``): the parameters to fit it on top of (default the model's own, e.g.
+        :meth:`moved` for the model after a share of its own step)."""
+        if base is not None and project:
+            raise DiagnoseError("fit_effect: a moved base has no projection of its own; pass project=False.")
+        base = self.params if base is None else base
+        params = eqx.tree_at(lambda p: p.effects, base, base.effects + (start,))
         free, prob = make_problem(params, self.batch, self.ocv, fit_base=False,
                                   free_effects=[False] * len(self.effects) + [True])
         x, unravel = ravel_pytree(free)
@@ -197,20 +203,27 @@ class _Linearisation:
         step = -(self.vt.T @ (np.asarray(uw) / self.sv))
         return fitted.effects[-1], step, cost
 
-    def model_with(self, effect: Effect | None, step, fraction: float):
-        """The model after ``fraction`` of the resistance step (``R (1 + fraction d)``, at least
-        ``R / 10``), with ``effect`` added (none when ``None``)."""
+    def moved(self, step, fraction: float) -> RefineParams:
+        """The parameters after ``fraction`` of the resistance step (``R (1 + fraction d)``, at
+        least ``R / 10``)."""
         factor = np.maximum(1.0 + fraction * np.asarray(step), 0.1)
-        moved = eqx.combine(self.unravel(self.flat + np.log(factor)), self.prob_r.frozen)
+        return eqx.combine(self.unravel(self.flat + np.log(factor)), self.prob_r.frozen)
+
+    def model_with(self, effect: Effect | None, step, fraction: float):
+        """The model after ``fraction`` of the resistance step (:meth:`moved`), with ``effect`` added
+        (none when ``None``)."""
+        moved = self.moved(step, fraction)
         if effect is not None:
             moved = eqx.tree_at(lambda p: p.effects, moved, tuple(moved.effects) + (effect,))
         return to_model(moved, self.model)
 
     def own_step(self):
         """The resistances' own Gauss-Newton step on the base residual, with no effect added:
-        ``d = -V S^-1 U^T w`` (``w`` the refinement residual at the model)."""
-        w = np.asarray(_residuals(self.flat, self.unravel, self.prob_r))
-        return -(self.vt.T @ ((self.u.T @ w) / self.sv))
+        ``d = -V S^-1 U^T w`` (``w`` the refinement residual at the model); computed once."""
+        if self._own is None:
+            w = np.asarray(_residuals(self.flat, self.unravel, self.prob_r))
+            self._own = -(self.vt.T @ ((self.u.T @ w) / self.sv))
+        return self._own
 
     def baselines(self, fit: Sequence[Test], held: Sequence[Test], base_fit, base_held) -> dict:
         """``{fraction: (fit residuals, held-out residuals)}`` of the model after ``fraction`` of its
@@ -323,13 +336,15 @@ def score_candidate(
 
     The effect is fitted from each of its starts to the residual that the model's own
     parameters cannot absorb (:class:`_Linearisation`) and the base takes the matching
-    Gauss-Newton step (or half of it); it is also fitted alone to the raw residual.  Of the
-    three trials, the one that fits the fit tests best when simulated is compared with the best the
-    model reaches *without* the effect, after none, half or all of its own resistance step
+    Gauss-Newton step (or half of it).  The reference is the best the model reaches *without*
+    the effect, after none, half or all of its own resistance step
     (:meth:`_Linearisation.baselines`, the one that fits the fit tests best): the
-    resistances' step alone lowers the error of a model that was never refined, and an effect
-    fitted alone can absorb a resistance error, and neither gain is the effect's.  That
-    comparison gives the information criterion and the score.  Every RMS reported is from
+    resistances' step alone lowers the error of a model that was never refined, and that gain
+    is not the effect's.  The effect is also fitted alone on top of that reference (the
+    model held there), a nested trial whose fit error is never above the reference's, so
+    that a linearised step that overshoots cannot hide an effect the data show.  Of the
+    three trials, the one that fits the fit tests best when simulated is compared with the
+    reference; that comparison gives the information criterion and the score.  Every RMS reported is from
     simulating those models.  With
     ``strict`` an effect these tests cannot identify is an error, otherwise it comes back
     ``skipped`` with the reason."""
@@ -353,14 +368,19 @@ def score_candidate(
         base_fit, base_held = residuals_split(model, fit, held, ocv)
     starts = cls.starts(base)
     fitted, step, _ = min((linear.fit_effect(st, max_steps) for st in starts), key=lambda r: r[2])
-    alone, _, _ = min((linear.fit_effect(st, max_steps, project=False) for st in starts), key=lambda r: r[2])
     # what the model reaches without the effect: the best fit of its own steps (no share, half, all)
     ref_fraction, (ref_fit, ref_held) = min(linear.baselines(fit, held, base_fit, base_held).items(),
                                             key=lambda kv: _nan_last(_sse(kv[1][0])))
     ref = _sse(ref_fit)
+    # the effect fitted alone on top of that reference: a nested trial (the effect's starts add
+    # nothing), so its fit error is never above the reference's
+    own = linear.own_step()
+    on_ref = linear.moved(own, ref_fraction)
+    alone, _, _ = min((linear.fit_effect(st, max_steps, project=False, base=on_ref) for st in starts),
+                      key=lambda r: r[2])
     trials = []
-    for effect, fraction in ((fitted, 1.0), (fitted, 0.5), (alone, 0.0)):  # with the base step, or alone
-        cand = linear.model_with(effect, step, fraction)
+    for effect, stp, fraction in ((fitted, step, 1.0), (fitted, step, 0.5), (alone, own, ref_fraction)):
+        cand = linear.model_with(effect, stp, fraction)
         res, res_held = residuals_split(cand, fit, held, ocv)
         if np.isfinite(sse := _sse(res)):
             trials.append((sse, fraction, cand, res, res_held))

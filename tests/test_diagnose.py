@@ -92,6 +92,25 @@ def test_the_resistances_own_step_is_not_credited_to_an_effect():
 
 
 @pytest.mark.slow
+def test_an_effect_that_starts_neutral_never_scores_a_worse_fit_than_its_reference():
+    """The linearised trials can overshoot where the model is not linear in its resistances (here a
+    Butler-Volmer series resistance, as the default fit keeps on electrochemical data): an
+    effect fitted on top of the reference itself is the nested trial that keeps the comparison
+    honest (with the effect's zero start, never a worse fit than the model without it)."""
+    c = S.make_campaign(temperatures=TEMPS, validate_temperatures=TEMPS, dt_s=2.0, noise_std=1e-4,
+                        effects=S.Effects.only("current_dependent_resistance", "ocv_temperature"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = fit_campaign(c, order=2, stabilise=True).model  # not refined: its own step is large
+    assert isinstance(model, ExtendedModel) and model.effect_names == ("current_dependent_resistance",)
+    d = diagnose(model, _tests(c), c.ocv, confirm=0)
+    for name in ("soc_drift", "ocv_temperature"):  # both start at zero: the model itself
+        x = d.candidate(name)
+        assert x.base_step > 0, d.format()
+        assert x.fit_rms_after_mv <= x.fit_rms_before_mv * (1 + 1e-9), d.format()
+
+
+@pytest.mark.slow
 def test_two_hidden_effects_are_found_over_two_rounds():
     c, model = _plain("hysteresis", "current_dependent_resistance")
     wf = find_effects(model, _tests(c), c.ocv, max_rounds=3)
