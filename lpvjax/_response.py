@@ -307,10 +307,13 @@ def sample_scale(batch: Batch) -> Float[Array, "n_e N"]:
 
 def penalty_residuals(params: RefineParams, smooth_soc: Array, smooth_temperature: Array) -> Array:
     """The smoothness penalties: second differences of the log parameters over the SoC nodes
-    (weight ``smooth_soc``) and over the temperature knots (weight ``smooth_temperature``)."""
+    (weight ``smooth_soc``) and over the temperature knots (weight ``smooth_temperature``), and
+    each effect's prior across SoC nodes (:meth:`~lpvjax.effects.Effect.soc_smoothness`, weight
+    ``smooth_soc``)."""
     ws, wt = jnp.sqrt(smooth_soc), jnp.sqrt(smooth_temperature)
     parts = [ws * _second_diff(params.log_r, 3), ws * _second_diff(params.log_r0, 2)]
     parts += [wt * _second_diff(p, 0) for p in (params.log_tau, params.log_r, params.log_r0)]
+    parts += [ws * e.soc_smoothness() for e in params.effects]
     return jnp.concatenate(parts)
 
 

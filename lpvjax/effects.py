@@ -175,6 +175,13 @@ class Effect(eqx.Module):
         """Why these tests cannot identify this effect (a sentence saying what to add), or ``None``."""
         return None
 
+    def soc_smoothness(self) -> Array:
+        """Residuals of a smoothness prior across SoC nodes (in the parameter's scaled unit),
+        weighed by refinement's ``smooth_soc`` as the resistances' second differences are; empty
+        for an effect without SoC-node parameters.  Where the data are silent (a node below
+        every fit test's SoC) it sets the value; elsewhere the data outweigh it."""
+        return jnp.zeros((0,))
+
     def implausible(self) -> str | None:
         """Why these fitted parameters are physically implausible (a sentence saying what to
         check), or ``None``.  The discrepancy workflow names no effect whose fit is implausible:
@@ -311,6 +318,10 @@ class EntropicOCV(Effect):
             return (f"the entropic term is zero at its reference temperature {self.reference_c:g} degC and every test "
                     "is there; add tests at other temperatures.")
         return None
+
+    def soc_smoothness(self):
+        d = self.dudt_mv_per_k  # second differences (mV/K): a node no test reaches is extrapolated linearly
+        return d[2:] - 2.0 * d[1:-1] + d[:-2] if d.shape[0] >= 3 else jnp.zeros((0,))
 
     def log_tau_shift(self, sig):
         return None  # acts through apply only

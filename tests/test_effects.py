@@ -161,3 +161,26 @@ def test_extended_model_forwards_only_the_base_models_grid():
         np.testing.assert_array_equal(getattr(ext, attr), getattr(base, attr))
     with pytest.raises(AttributeError):
         ext.log_tau  # the base model's parameters leave the effects out: use ext.base  # noqa: B018
+
+
+def test_an_entropic_node_that_no_test_reaches_follows_its_neighbours():
+    """The entropic term's SoC-node values carry refinement's smoothness prior (``smooth_soc``),
+    as the resistances do: a node below every test's SoC, which the data cannot see, is set by
+    it (on the line through the nodes above) instead of staying wherever it started, and the
+    nodes the tests reach still come from the data (the truth's values)."""
+    from lpvjax.effects import EntropicOCV
+
+    effects = S.Effects(ocv_temperature=ENTROPIC)
+    truth = S.true_model(PARAMS, TEMPS, effects=effects)
+    tests = [_truth_test(effects, temp, seed=k) for k, temp in enumerate(TEMPS)]
+    zmin = min(float(np.min(lpvjax.soc(t))) for t in tests)
+    nodes = np.append(np.asarray(truth.base.knots), 1.0)
+    silent = [k for k in range(nodes.size - 1) if nodes[k + 1] <= zmin]  # no sample on its hat function
+    reached = [k for k in range(1, nodes.size - 1) if nodes[k - 1] >= zmin]  # its whole hat inside the data
+    assert len(silent) >= 2 and len(reached) >= 3, (zmin, nodes)
+    start = ExtendedModel(truth.base, (EntropicOCV(jnp.full(nodes.size, 0.3)),))  # 0.3 mV/K everywhere
+    got = np.asarray(refine(start, tests, PARAMS.ocv, fit_base=False, max_steps=40).model.effects[0].dudt_mv_per_k)
+    want = 1e3 * np.interp(nodes, ENTROPIC.soc_knots, ENTROPIC.dudt_v_per_k)
+    np.testing.assert_allclose(got[reached], want[reached], atol=0.02)  # mV/K
+    for k in silent:  # zero second difference: linear extrapolation of the nodes above
+        assert abs(got[k] - 2.0 * got[k + 1] + got[k + 2]) < 1e-3, (k, got)
