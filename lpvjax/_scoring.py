@@ -344,8 +344,9 @@ def score_candidate(
     (:meth:`_Linearisation.baselines`, the one that fits the fit tests best): the
     resistances' step alone lowers the error of a model that was never refined, and that gain
     is not the effect's.  The effect is also fitted alone on top of that reference (the
-    model held there), a nested trial whose fit error is never above the reference's, so
-    that a linearised step that overshoots cannot hide an effect the data show.  Of the
+    model held there), a nested trial: from a start that adds nothing its fit error is never
+    above the reference's, so a linearised step that overshoots cannot hide an effect the data
+    show.  Of the
     three trials, the one that fits the fit tests best when simulated is compared with the
     reference; that comparison gives the information criterion and the score.  Every RMS reported is from
     simulating those models.  With
@@ -375,8 +376,8 @@ def score_candidate(
     ref_fraction, (ref_fit, ref_held) = min(linear.baselines(fit, held, base_fit, base_held).items(),
                                             key=lambda kv: _nan_last(_sse(kv[1][0])))
     ref = _sse(ref_fit)
-    # the effect fitted alone on top of that reference: a nested trial (the effect's starts add
-    # nothing), so its fit error is never above the reference's
+    # the effect fitted alone on top of that reference: a nested trial, so from a start that adds
+    # nothing (the entropic term's zeros, no SoC drift) its fit error is never above the reference's
     own = linear.own_step()
     on_ref = linear.moved(own, ref_fraction)
     alone, _, _ = min((linear.fit_effect(st, max_steps, project=False, base=on_ref) for st in starts),

@@ -140,7 +140,8 @@ class Effect(eqx.Module):
     and implement both hooks, :meth:`log_tau_shift` and :meth:`apply` (an effect that acts
     through one of them makes the other the identity: ``None``, resp. ``y``), and
     :meth:`physical` and :meth:`starts`.  :meth:`check_data` is optional (by default any data
-    will do).  A class that misses one of these cannot be instantiated (``TypeError``).
+    will do), and so is :meth:`soc_smoothness` (by default no prior).  A class that misses
+    one of the others cannot be instantiated (``TypeError``).
     """
 
     name: eqx.AbstractClassVar[str]
