@@ -264,9 +264,9 @@ def _projected_normal(flat, unravel, prob, u):
 
     w, jac = value_and_jacfwd(lambda v: problem_residuals(unravel(v), prob), flat)
     # an effect's own prior residuals (:meth:`~lpvjax.effects.Effect.soc_smoothness`) come last and
-    # do not depend on the resistances: zero rows of ``U``
-    u = jnp.pad(u, ((0, w.shape[0] - u.shape[0]), (0, 0)))
-    proj = u.T @ jnp.concatenate([w[:, None], jac], axis=1)
+    # do not depend on the resistances (zero rows of ``U``): ``U`` spans the first rows only
+    nu = u.shape[0]
+    proj = u.T @ jnp.concatenate([w[:nu, None], jac[:nu]], axis=1)
     uw, uj = proj[:, 0], proj[:, 1:]
     cost = jnp.maximum(w @ w - uw @ uw, 0.0)
     return cost, jac.T @ jac - uj.T @ uj, jac.T @ w - uj.T @ uw, uw

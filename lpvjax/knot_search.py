@@ -113,18 +113,18 @@ class _Temperature:
         self.keys, self.normals = keys, []
         hinge = np.asarray(keys, np.float64)
 
+        new_cols = [d * g1 + c for d in range(2) for c, k in enumerate(names) if k not in old_names]
+        # (channel, its branch columns in the previous phi_b): phi_b's column (k, j) = -filter_k(mu_j)
+        kept = [(d * g1 + c, np.arange(n) * 2 * g1_old + d * g1_old + old_names.index(k))
+                for d in range(2) for c, k in enumerate(names) if k in old_names]
+
         def blocks(e: int, rec: Record):
             mu = scheduling_input(rec.current_a, rec.z, hinge)  # (N, 2 (len(keys) + 1)), direction-major
             filt = np.empty((n, 2 * g1, rec.y.size))
-            new = [c for c, k in enumerate(names) if k not in old_names]
-            if new:
-                cols = [d * g1 + c for d in range(2) for c in new]
-                filt[:, cols] = branch_filter(mu[:, cols], self.lam)
-            for c, k in enumerate(names):
-                if k in old_names:
-                    for d in range(2):
-                        j = d * g1_old + old_names.index(k)  # phi_b's column (k, j) = -filter_k(mu_j)
-                        filt[:, d * g1 + c] = -previous[e].phi_b[:, np.arange(n) * 2 * g1_old + j].T
+            if new_cols:
+                filt[:, new_cols] = branch_filter(mu[:, new_cols], self.lam)
+            for col, src in kept:
+                filt[:, col] = -previous[e].phi_b[:, src].T
             self.normals.append(branch_normals(mu, rec.y, self.lam, filt))
             return self.normals[-1].with_feedthrough(mu, rec.y)
 

@@ -88,7 +88,6 @@ def nnls_gram(S: np.ndarray, r: np.ndarray, max_iter: int | None = None, start: 
     ``start``, a boolean mask of them, saves that solve for a caller that has it.
     """
     p = r.size
-    passive = np.zeros(p, bool)
     w = np.zeros(p)
     tol = 1e-12 * max(float(np.abs(r).max()), 1e-300)
 
