@@ -10,10 +10,15 @@ Notation.  ``w[t] = [u[t]; y[t]]`` (``d = m + l`` channels), ``b = 2 * block_row
 Structure used (no Hankel, O(r^2 + r * chunk) memory, ``r = b d``):
 
 1. Lagged products over the whole record, ``L_k = sum_t w[t] w[t+k]^T`` for ``k < b``, from the
-   record cut into consecutive blocks of ``b`` samples, ``Z[s] = [w[sb]; ...; w[sb+b-1]]``:
-   ``P0 = sum_s Z[s] Z[s]^T`` and ``P1 = sum_s Z[s] Z[s+1]^T`` (two dense ``r x r`` GEMMs per
-   chunk of blocks, accumulated in a ``lax.fori_loop`` over chunks), then
-   ``L_k = sum_{p<b-k} P0[p, p+k] + sum_{p>=b-k} P1[p, p+k-b]``.
+   record cut into consecutive blocks of ``s`` samples (``s <= b``, see :func:`block_plan`),
+   ``Z[q] = [w[qs]; ...; w[qs+s-1]]``: the shifted block products
+   ``P_j = sum_q Z[q] Z[q+j]^T`` for ``j = 0 .. J``, ``J = ceil((b - 1) / s)`` (``J + 1`` dense
+   ``s d x s d`` GEMMs per chunk of blocks, accumulated in a ``lax.fori_loop`` over chunks).
+   Block ``(p, p')`` of ``P_j`` sums the pairs ``w[t] w[t+k]^T`` with ``k = j s + p' - p``, each
+   pair exactly once, so ``L_k`` is a sum of block diagonals.  The flops per sample are
+   ``2 (J + 1) s d^2 ~ 2 (b + s) d^2`` against ``2 b d^2`` for the lags themselves: short
+   blocks waste little, long ones (``s = b``, two products) twice as much and, for large
+   ``b d``, update a large accumulator from thin GEMMs.
 2. With ``w`` zero outside the record, the windows ``t = -(b-1) .. N-1`` sum to the block
    Toeplitz matrix of the ``L_k``; ``G`` is that matrix minus the ``b - 1`` windows before the
    record and the ``b - 1`` past its end, two GEMMs with zero-padded edge Hankels.
@@ -43,7 +48,8 @@ from . import _x64 as _x64  # noqa: F401
 # Module-level so tests can shrink them to exercise the multi-segment / multi-chunk paths.
 SEG_SAMPLES = 1 << 15
 CHUNK_SAMPLES = 5120  # target samples per GEMM chunk of the lagged products ...
-CHUNK_BLOCKS = 512  # ... and at most this many blocks of ``b`` samples per chunk
+CHUNK_BLOCKS = 512  # ... and at most this many blocks per chunk
+GEMM_ROWS = 128  # the lag kernel's blocks are the fewest samples s with s d >= this (or s = b)
 LS_SUB = 32  # sub-block length of the two-level simulation-regressor kernel
 LS_SUBS = 32  # sub-blocks per chunk (chunk = LS_SUB * LS_SUBS samples)
 QR_CHUNK = 256  # Hankel columns per QR update in the fallback path
@@ -55,16 +61,39 @@ def seg_plan(chunk: int) -> int:
     return max(chunk, SEG_SAMPLES // chunk * chunk)
 
 
-def gram_plan(b: int) -> tuple[int, int]:
-    """Blocks per segment buffer ``nbk`` and blocks per chunk ``cs`` (independent of ``N``).
+def block_plan(b: int, d: int) -> tuple[int, int]:
+    """Block length ``s`` (samples) and number of shifts ``J`` of the lag kernel for ``b`` lags.
 
-    ``cs * b ~ CHUNK_SAMPLES``: long enough that the per-chunk ``(2, r, r)`` accumulator update
-    is small next to the GEMMs, short enough that the zero padding of the last chunk costs little.
+    ``s`` minimises the work ``(J + 1) s`` (``J = ceil((b - 1) / s)``) over the blocks whose
+    GEMMs have at least :data:`GEMM_ROWS` rows (``s d >= GEMM_ROWS``), the longest on a tie;
+    ``s = b`` (two products) when ``b d`` is below that.  Measured on 2 cores, ``d = 21``:
+    ``b = 20`` -> ``s = 7`` (0.8x the time of ``s = b``), ``b = 80`` -> ``s = 8`` (0.3x).
     """
-    cs = max(1, min(CHUNK_BLOCKS, CHUNK_SAMPLES // b))
-    nbk = seg_plan(cs * b) // b
+    lo = max(1, -(-int(GEMM_ROWS) // d))
+    if lo >= b:
+        return b, 1
+    best = None
+    for s in range(lo, b + 1):
+        shifts = -(-(b - 1) // s)
+        key = ((shifts + 1) * s, -s)
+        if best is None or key < best[0]:
+            best = (key, s, shifts)
+    return best[1], best[2]
+
+
+def gram_plan(b: int, d: int) -> tuple[int, int, int, int]:
+    """``(s, J, nbk, cs)``: block length and shifts (:func:`block_plan`), blocks per segment
+    buffer ``nbk`` and blocks per chunk ``cs`` (none of them depends on ``N``).
+
+    ``cs * s ~ CHUNK_SAMPLES``: long enough that the per-chunk ``(J + 1, s d, s d)`` accumulator
+    update is small next to the GEMMs, short enough that the zero padding of the last chunk
+    costs little.
+    """
+    s, shifts = block_plan(b, d)
+    cs = max(1, min(CHUNK_BLOCKS, CHUNK_SAMPLES // s))
+    nbk = seg_plan(cs * s) // s
     assert nbk % cs == 0
-    return nbk, cs
+    return s, shifts, nbk, cs
 
 
 def segments(arrays, seg_len: int, overlap: int, n: int):
@@ -111,45 +140,50 @@ def stream(step, carry, arrays, seg_len: int, overlap: int, n: int):
 # --------------------------------------------------------------------------------------------
 
 
-@partial(jax.jit, static_argnames=("b", "cs"), donate_argnums=0)
-def lag_segment(acc, u_buf, y_buf, n_chunks, *, b: int, cs: int):
-    """Add one segment's block products ``P0 = sum Z[s] Z[s]^T``, ``P1 = sum Z[s] Z[s+1]^T``.
+@partial(jax.jit, static_argnames=("blk", "shifts", "cs"), donate_argnums=0)
+def lag_segment(acc, u_buf, y_buf, n_chunks, *, blk: int, shifts: int, cs: int):
+    """Add one segment's shifted block products ``P_j = sum_q Z[q] Z[q+j]^T``, ``j <= shifts``.
 
-    ``acc`` is ``(2, r, r)`` (``P0``, ``P1``), ``r = b (m + l)``, interleaved order, and is
-    donated (its buffer becomes the result's: the caller must not use it again); the segment
-    buffers hold ``nbk * b + b`` samples (the last ``b`` overlap the next segment); only the
-    first ``n_chunks`` chunks of ``cs`` blocks are visited (the rest is padding).
+    ``acc`` is ``(shifts + 1, r, r)``, ``r = blk (m + l)``, interleaved order, and is donated
+    (its buffer becomes the result's: the caller must not use it again); the segment buffers
+    hold ``nbk * blk + shifts * blk`` samples (the last ``shifts * blk`` overlap the next
+    segment); only the first ``n_chunks`` chunks of ``cs`` blocks are visited (the rest is
+    padding).
     """
     m = u_buf.shape[1]
     l = y_buf.shape[1]
-    r = b * (m + l)
-    win_len = (cs + 1) * b
+    r = blk * (m + l)
+    win_len = (cs + shifts) * blk
 
     def body(c, acc):
-        start = c * (cs * b)
+        start = c * (cs * blk)
         wu = lax.dynamic_slice_in_dim(u_buf, start, win_len)
         wy = lax.dynamic_slice_in_dim(y_buf, start, win_len)
-        zt = jnp.concatenate([wu, wy], axis=1).reshape(cs + 1, r).T  # (r, cs + 1)
+        zt = jnp.concatenate([wu, wy], axis=1).reshape(cs + shifts, r).T  # (r, cs + shifts)
         z0 = zt[:, :cs]
-        p0 = z0 @ z0.T
-        p1 = z0 @ zt[:, 1:].T
-        return acc + jnp.stack([p0, p1])
+        return acc + jnp.stack([z0 @ zt[:, j:j + cs].T for j in range(shifts + 1)])
 
     return lax.fori_loop(0, n_chunks, body, acc)
 
 
-def _lagged_products(p0, p1, b: int, d: int):
-    """``L_k = sum_t w[t] w[t+k]^T`` for ``k = 0..b-1`` from the block products; ``(b, d, d)``."""
-    p0r = p0.reshape(b, d, b, d).transpose(0, 2, 1, 3)
-    p1r = p1.reshape(b, d, b, d).transpose(0, 2, 1, 3)
-    k = np.arange(b)[:, None]
-    p = np.arange(b)[None, :]
-    q0 = p + k
-    q1 = p + k - b
-    pp = np.broadcast_to(p, (b, b))
-    t0 = jnp.where((q0 < b)[..., None, None], p0r[pp, np.clip(q0, 0, b - 1)], 0.0)
-    t1 = jnp.where((q1 >= 0)[..., None, None], p1r[pp, np.clip(q1, 0, b - 1)], 0.0)
-    return (t0 + t1).sum(axis=1)
+def _lagged_products(acc, b: int, d: int):
+    """``L_k = sum_t w[t] w[t+k]^T`` for ``k = 0..b-1`` from the shifted block products; ``(b, d, d)``.
+
+    Block ``(p, p + delta)`` of ``P_j`` holds lag ``j s + delta``; the block diagonals are
+    summed, then added into their lags (lag ``< 0``: the unused lower triangle of ``P_0``).
+    """
+    n_shift, r, _ = acc.shape
+    s = r // d
+    blocks = acc.reshape(n_shift, s, d, s, d).transpose(0, 1, 3, 2, 4)  # (J + 1, s, s, d, d)
+    delta = np.arange(-(s - 1), s)
+    p = np.arange(s)
+    q = p[None, :] + delta[:, None]  # (2s - 1, s)
+    inside = (q >= 0) & (q < s)
+    diag = jnp.where(inside[None, :, :, None, None],
+                     blocks[:, np.broadcast_to(p, q.shape), np.clip(q, 0, s - 1)], 0.0).sum(axis=2)
+    lag = np.arange(n_shift)[:, None] * s + delta[None, :]  # (J + 1, 2s - 1)
+    keep = (lag >= 0) & (lag < b)
+    return jnp.zeros((b, d, d), acc.dtype).at[lag[keep]].add(diag[keep])
 
 
 def _edge_hankel(edge, b: int, front: bool):
@@ -170,7 +204,7 @@ def _edge_hankel(edge, b: int, front: bool):
 def experiment_gram(acc, head, tail, *, b: int):
     """Exact Gram ``H H^T`` of one experiment (interleaved order) and its lag-0 product.
 
-    ``acc`` = stacked ``(P0, P1)`` over the whole record, ``head = w[0:b-1]``,
+    ``acc`` = the stacked shifted block products (:func:`lag_segment`) over the whole record, ``head = w[0:b-1]``,
     ``tail = w[N-b+1:N]`` (``(b-1, d)`` each).  Returns ``(G, L0)`` with ``G`` of shape ``(b d, b d)`` and
     ``L0 = sum_{t<N} w[t] w[t]^T`` (``d x d``, whole record).
 
@@ -181,7 +215,7 @@ def experiment_gram(acc, head, tail, *, b: int):
     zero-padded edge Hankels (``O(b^3 d^2)`` flops, no ``(b, 2b, d, d)`` gathers).
     """
     d = head.shape[1]
-    lag = _lagged_products(acc[0], acc[1], b, d)  # (b, d, d)
+    lag = _lagged_products(acc, b, d)  # (b, d, d)
     pq = np.arange(b)[None, :] - np.arange(b)[:, None]  # q - p
     toep = jnp.where(
         (pq >= 0)[..., None, None],

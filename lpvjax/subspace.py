@@ -79,8 +79,6 @@ PE_COND_LIMIT = 1e12
 #: Ridge (relative to the largest eigenvalue) added to the input rows of a Gram that is not
 #: persistently exciting of order ``2 i`` although no two inputs are collinear at lag 0.
 PE_RIDGE = 1e-10
-#: Power iterations for ``lambda_max`` of the input Gram (:func:`_factor`).
-POWER_ITERATIONS = 10
 #: Relative singular-value cutoff for the row space of ``L22`` (QR fallback path).
 _RCOND_WP = 1e-10
 
@@ -160,9 +158,10 @@ def _factor(g, sumsq, n_total, j_total, *, b: int, m: int, l: int):
     """Scale the summed Gram by channel RMS, divide by ``j``, reorder, factor.
 
     Returns ``(gp, lfac, pe, rms)``: the scaled Gram in ``[U_f; U_p; Y_p; Y_f]`` order, its
-    Cholesky factor (NaN if not positive definite), ``pe = (lambda_max, min pivot, gp finite)``:
-    the first two of the input part ``G_UU`` (power iteration; smallest Cholesky pivot
-    ``L_kk^2`` of the leading ``G_UU`` block, an upper bound of ``lambda_min``), the last 1.0
+    Cholesky factor (NaN if not positive definite), ``pe = (lambda bound, min pivot, gp finite)``:
+    the first two of the input part ``G_UU`` (Gershgorin's upper bound of ``lambda_max``, the
+    largest absolute row sum; smallest Cholesky pivot ``L_kk^2`` of the leading ``G_UU`` block,
+    an upper bound of ``lambda_min``), the last 1.0
     where every entry of ``gp`` is finite (the host reads ``gp`` only when something is
     wrong), and the channel RMS values (data units).
 
@@ -177,16 +176,10 @@ def _factor(g, sumsq, n_total, j_total, *, b: int, m: int, l: int):
     gp = _to_core_order(_to_core_order(gs, 0, b=b, m=m, l=l), 1, b=b, m=m, l=l)
     gp = 0.5 * (gp + gp.T)
     mu = 2 * m * i
-    guu = gp[:mu, :mu]
-
-    def power(_, v):
-        w = guu @ v
-        return w / jnp.linalg.norm(w)
-
-    # the estimate only gates a 1e10-1e12 condition test, so a Rayleigh quotient within a few
-    # per cent is ample: 10 iterations from the all-ones start (the lag-0 mode of smooth inputs)
-    v = lax.fori_loop(0, POWER_ITERATIONS, power, jnp.ones(mu) / math.sqrt(mu))
-    lam_max = v @ (guu @ v)
+    # Gershgorin's bound of lambda_max(G_UU) (the largest absolute row sum): one pass over the
+    # block, where power iteration took ten.  It only gates a 1e10-1e12 condition test, and on
+    # the demo, Plett and DFN campaigns it lies within 1.1-1.3x of lambda_max.
+    lam_max = jnp.max(jnp.sum(jnp.abs(gp[:mu, :mu]), axis=1))
     lfac = lax.linalg.cholesky(gp, symmetrize_input=False)  # gp is symmetric already
     min_pivot = jnp.min(jnp.diagonal(lfac)[:mu] ** 2)
     return gp, lfac, jnp.stack([lam_max, min_pivot, jnp.isfinite(gp).all().astype(gp.dtype)]), rms
@@ -436,14 +429,14 @@ def _experiment_gram_host(u: np.ndarray, y: np.ndarray, b: int, g_acc=None):
     """
     n_e, m = u.shape
     l = y.shape[1]
-    r = b * (m + l)
-    nbk, cs = _gram.gram_plan(b)
+    blk, shifts, nbk, cs = _gram.gram_plan(b, m + l)
+    r = blk * (m + l)
 
     def step(acc, bufs, nv):
-        n_blocks = -(-nv // b)  # ceil(nv / b) blocks hold data
-        return _gram.lag_segment(acc, *bufs, -(-n_blocks // cs), b=b, cs=cs)
+        n_blocks = -(-nv // blk)  # ceil(nv / blk) blocks hold data
+        return _gram.lag_segment(acc, *bufs, -(-n_blocks // cs), blk=blk, shifts=shifts, cs=cs)
 
-    acc = _gram.stream(step, jnp.zeros((2, r, r)), [u, y], nbk * b, b, n_e)
+    acc = _gram.stream(step, jnp.zeros((shifts + 1, r, r)), [u, y], nbk * blk, shifts * blk, n_e)
     head = np.concatenate([u[: b - 1], y[: b - 1]], axis=1)
     tail = np.concatenate([u[n_e - b + 1:], y[n_e - b + 1:]], axis=1)
     g, lag0 = _gram.experiment_gram(acc, head, tail, b=b)
@@ -732,8 +725,10 @@ class Projection(eqx.Module):
     l: int = eqx.field(static=True)
     method: str = eqx.field(static=True)
     checked_order: int | None = eqx.field(static=True, default=None)
-    #: ``lambda_max / min L_kk^2`` of the channel-scaled input rows of the Gram (a lower bound of
-    #: their condition number, as in :func:`lpvjax.scheduling.check_excitation`); ``inf`` if singular.
+    #: Condition estimate of the channel-scaled input rows of the Gram: Gershgorin's bound of
+    #: ``lambda_max`` over ``min L_kk^2`` (an upper bound of ``lambda_min``), within ~1.3x of
+    #: ``lambda_max / min L_kk^2`` on real data; a gate for the exact check of
+    #: :func:`lpvjax.scheduling.check_excitation`, ``inf`` if singular.
     input_condition: float = eqx.field(static=True, default=math.inf)
     #: ``lfac`` is the Gram's Cholesky factor (not the QR fallback's): its ``U_f`` block is
     #: nonsingular lower triangular, which :func:`_ac` uses.

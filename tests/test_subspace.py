@@ -168,8 +168,13 @@ def small_data():
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("gemm_rows", [1, 5, 128])
 @pytest.mark.parametrize("n_samples", [157, 160, 1003])
-def test_structured_gram_equals_explicit(n_samples, monkeypatch):
+def test_structured_gram_equals_explicit(n_samples, gemm_rows, monkeypatch):
+    """Every block plan of the lag kernel (one-sample blocks, blocks shorter than the
+    ``b = 6`` lags with three shifts, and ``s = b``) gives the explicit Gram."""
+    monkeypatch.setattr(_gram, "GEMM_ROWS", gemm_rows)
+    assert _gram.block_plan(6, 4) == {1: (1, 5), 5: (2, 3), 128: (6, 1)}[gemm_rows]
     rng = np.random.default_rng(n_samples)
     u = rng.standard_normal((n_samples, 2)) + 0.3
     y = rng.standard_normal((n_samples, 2))
@@ -437,6 +442,7 @@ def test_no_recompilation_for_new_record_length(path, monkeypatch):
     if path in ("small_segments", "direct_ls"):
         monkeypatch.setattr(_gram, "SEG_SAMPLES", 256)
         monkeypatch.setattr(_gram, "CHUNK_BLOCKS", 4)
+        monkeypatch.setattr(_gram, "GEMM_ROWS", 5)  # blocks shorter than b, three shifts
         monkeypatch.setattr(_gram, "LS_SUB", 8)
         monkeypatch.setattr(_gram, "LS_SUBS", 4)
     if path == "direct_ls":
