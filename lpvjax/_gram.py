@@ -24,9 +24,11 @@ Structure used (no Hankel, O(r^2 + r * chunk) memory, ``r = b d``):
    record and the ``b - 1`` past its end, two GEMMs with zero-padded edge Hankels.
 
 The record is fed in fixed-size *segments* (host slices, the last one zero padded) of fixed-size
-*chunks*.  Segment and chunk lengths depend only on ``b`` and the module constants below, never
-on ``N``; how much of a segment is real is a traced (dynamic) count, so every kernel compiles
-once per ``(m, l, b, order)`` and a record of another length reuses the compiled code.  Device
+*chunks*.  Chunk lengths depend only on ``b`` and the module constants below, never on ``N``;
+segments come in two lengths, a short one for records of at most ``SEG_SAMPLES`` samples
+(so that a 1e4-sample record is not padded and copied to 3e4) and a long one otherwise.  How
+much of a segment is real is a traced (dynamic) count, so every kernel compiles at most twice
+per ``(m, l, b, order)`` and a record of another length reuses the compiled code.  Device
 memory does not grow with ``N``.  All quantities are in the units of the data (no scaling here).
 """
 
@@ -43,10 +45,12 @@ from . import _x64 as _x64  # noqa: F401
 
 
 # Segment length (samples) fed to one jitted call and chunk sizes inside it.  None of the sizes
-# depends on the record length (so a new N never recompiles); the tail of a record is padded
-# to a whole segment on the host and the kernels stop after the last chunk holding data.
-# Module-level so tests can shrink them to exercise the multi-segment / multi-chunk paths.
+# depends on the record length beyond the short/long choice (so a new N recompiles at most
+# once); the tail of a record is padded to a whole segment on the host and the kernels stop
+# after the last chunk holding data.  Module-level so tests can shrink them to exercise the
+# multi-segment / multi-chunk paths.
 SEG_SAMPLES = 1 << 15
+SHORT_SEGMENT_DIVISOR = 4  # records of <= SEG_SAMPLES samples go in segments this much shorter
 CHUNK_SAMPLES = 5120  # target samples per GEMM chunk of the lagged products ...
 CHUNK_BLOCKS = 512  # ... and at most this many blocks per chunk
 GEMM_ROWS = 128  # the lag kernel's blocks are the fewest samples s with s d >= this (or s = b)
@@ -55,10 +59,14 @@ LS_SUBS = 32  # sub-blocks per chunk (chunk = LS_SUB * LS_SUBS samples)
 QR_CHUNK = 256  # Hankel columns per QR update in the fallback path
 
 
-def seg_plan(chunk: int) -> int:
-    """Segment length: the largest multiple of ``chunk`` in ``SEG_SAMPLES`` (at least one chunk)."""
+def seg_plan(chunk: int, n: int) -> int:
+    """Segment length for a record of ``n`` samples: the largest multiple of ``chunk`` in
+    ``SEG_SAMPLES``, or in ``SEG_SAMPLES // SHORT_SEGMENT_DIVISOR`` when ``n <= SEG_SAMPLES``
+    (at least one chunk).  Measured at ``n = 1e4`` (2 cores): the short segments take 0.8x
+    the time of one padded long segment; at ``1e6`` the short ones would cost 1.1x."""
     chunk = max(1, int(chunk))
-    return max(chunk, SEG_SAMPLES // chunk * chunk)
+    cap = SEG_SAMPLES if n > SEG_SAMPLES else SEG_SAMPLES // max(1, int(SHORT_SEGMENT_DIVISOR))
+    return max(chunk, cap // chunk * chunk)
 
 
 def block_plan(b: int, d: int) -> tuple[int, int]:
@@ -81,9 +89,9 @@ def block_plan(b: int, d: int) -> tuple[int, int]:
     return best[1], best[2]
 
 
-def gram_plan(b: int, d: int) -> tuple[int, int, int, int]:
+def gram_plan(b: int, d: int, n: int) -> tuple[int, int, int, int]:
     """``(s, J, nbk, cs)``: block length and shifts (:func:`block_plan`), blocks per segment
-    buffer ``nbk`` and blocks per chunk ``cs`` (none of them depends on ``N``).
+    buffer ``nbk`` (:func:`seg_plan` for a record of ``n`` samples) and blocks per chunk ``cs``.
 
     ``cs * s ~ CHUNK_SAMPLES``: long enough that the per-chunk ``(J + 1, s d, s d)`` accumulator
     update is small next to the GEMMs, short enough that the zero padding of the last chunk
@@ -91,7 +99,7 @@ def gram_plan(b: int, d: int) -> tuple[int, int, int, int]:
     """
     s, shifts = block_plan(b, d)
     cs = max(1, min(CHUNK_BLOCKS, CHUNK_SAMPLES // s))
-    nbk = seg_plan(cs * s) // s
+    nbk = seg_plan(cs * s, n) // s
     assert nbk % cs == 0
     return s, shifts, nbk, cs
 

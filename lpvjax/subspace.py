@@ -425,18 +425,20 @@ def _experiment_gram_host(u: np.ndarray, y: np.ndarray, b: int, g_acc=None):
     ``g_acc`` (zero if ``None``) and its lag-0 product ``L0``.  A sum of experiments is added
     on the host, so no compiled program depends on how many there are.
 
-    Every jitted shape here depends on ``(m, l, b)`` only, never on the record length.
+    Every jitted shape here depends on ``(m, l, b)`` and on whether the record is short or long
+    (:func:`lpvjax._gram.seg_plan`), never on the exact record length.
     """
     n_e, m = u.shape
     l = y.shape[1]
-    blk, shifts, nbk, cs = _gram.gram_plan(b, m + l)
+    blk, shifts, nbk, cs = _gram.gram_plan(b, m + l, n_e)
     r = blk * (m + l)
 
     def step(acc, bufs, nv):
         n_blocks = -(-nv // blk)  # ceil(nv / blk) blocks hold data
         return _gram.lag_segment(acc, *bufs, -(-n_blocks // cs), blk=blk, shifts=shifts, cs=cs)
 
-    acc = _gram.stream(step, jnp.zeros((shifts + 1, r, r)), [u, y], nbk * blk, shifts * blk, n_e)
+    # zeros made on the host and transferred: an eager jnp.zeros is a dispatched XLA program
+    acc = _gram.stream(step, jax.device_put(np.zeros((shifts + 1, r, r))), [u, y], nbk * blk, shifts * blk, n_e)
     head = np.concatenate([u[: b - 1], y[: b - 1]], axis=1)
     tail = np.concatenate([u[n_e - b + 1:], y[n_e - b + 1:]], axis=1)
     g, lag0 = _gram.experiment_gram(acc, head, tail, b=b)
@@ -455,7 +457,7 @@ def _qr_lfactor(us, ys, i: int, rms: np.ndarray, j_total: int) -> jax.Array:
     for u, y in zip(us, ys):
         j_e = u.shape[0] - b + 1
         cq = max(1, _gram.QR_CHUNK)
-        seg = _gram.seg_plan(cq)  # fixed shapes: a new record length does not recompile
+        seg = _gram.seg_plan(cq, j_e)  # two fixed shapes: a new record length recompiles at most once
         rfac = _gram.stream(
             lambda rf, bufs, nv: _gram.qr_segment(rf, *bufs, nv, col_scale, perm, b=b, cq=cq),
             rfac, [u, y], seg, b, j_e)
@@ -477,17 +479,18 @@ def _ls_normal(u, y, lag0, aj, cj, lyap: bool) -> np.ndarray:
     n = aj.shape[0]
     p = n * m + l * m + n
     c2, q = max(1, _gram.LS_SUB), max(1, _gram.LS_SUBS)
-    seg = _gram.seg_plan(c2 * q)  # fixed shapes: a new record length does not recompile
-    x = jnp.concatenate([jnp.zeros((m * l, n)), cj], axis=0)
+    seg = _gram.seg_plan(c2 * q, n_e)  # two fixed shapes: a new record length recompiles at most once
+    # the initial carries are built on the host and transferred (no eager XLA programs)
+    x = jax.device_put(np.concatenate([np.zeros((m * l, n)), np.asarray(cj)], axis=0))
     if lyap:
-        carry = (x, jnp.zeros((l, m * n + n, m + 1)), jnp.zeros((l, m * n + n)))
+        carry = (x, jax.device_put(np.zeros((l, m * n + n, m + 1))), jax.device_put(np.zeros((l, m * n + n))))
         carry = _gram.stream(
             lambda cr, bufs, nv: _gram.ls_lyap_segment(*cr, *bufs, nv, aj, cj, c2=c2, q=q),
             carry, [u, y], seg, 0, n_e)
         return np.asarray(_gram.ls_assemble(carry[1], carry[2], lag0, aj, cj))
     carry = _gram.stream(
         lambda cr, bufs, nv: _gram.ls_segment(*cr, *bufs, nv, aj, cj, c2=c2, q=q),
-        (x, jnp.zeros((p + 1, p + 1))), [u, y], seg, 0, n_e)
+        (x, jax.device_put(np.zeros((p + 1, p + 1)))), [u, y], seg, 0, n_e)
     return np.asarray(carry[1])
 
 
