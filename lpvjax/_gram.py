@@ -129,17 +129,17 @@ def segments(arrays, seg_len: int, overlap: int, n: int):
 def stream(step, carry, arrays, seg_len: int, overlap: int, n: int):
     """``carry = step(carry, device_buffers, n_valid)`` over the segments of a record.
 
-    At most two segments live on the device at once (JAX dispatch is asynchronous: without
-    the wait every segment's copy would be queued, i.e. the whole record copied).
+    The host buffers go to the jitted ``step`` as they are: its C++ dispatch copies them
+    (cheaper than a Python-level ``jax.device_put`` per buffer).  At most two segments live
+    on the device at once (dispatch is asynchronous: without the wait every segment's copy
+    would be queued, i.e. the whole record copied).
     """
     prev = None
     for bufs, nv in segments(arrays, seg_len, overlap, n):
         if prev is not None:
             jax.block_until_ready(prev)
-        dev = [jax.device_put(buf) for buf in bufs]  # a transfer, no per-shape compile
-        carry = step(carry, dev, nv)
+        carry = step(carry, bufs, nv)
         prev = carry
-        del dev
     return carry
 
 

@@ -437,8 +437,8 @@ def _experiment_gram_host(u: np.ndarray, y: np.ndarray, b: int, g_acc=None):
         n_blocks = -(-nv // blk)  # ceil(nv / blk) blocks hold data
         return _gram.lag_segment(acc, *bufs, -(-n_blocks // cs), blk=blk, shifts=shifts, cs=cs)
 
-    # zeros made on the host and transferred: an eager jnp.zeros is a dispatched XLA program
-    acc = _gram.stream(step, jax.device_put(np.zeros((shifts + 1, r, r))), [u, y], nbk * blk, shifts * blk, n_e)
+    # host zeros, copied by the kernel's dispatch: an eager jnp.zeros is a dispatched XLA program
+    acc = _gram.stream(step, np.zeros((shifts + 1, r, r)), [u, y], nbk * blk, shifts * blk, n_e)
     head = np.concatenate([u[: b - 1], y[: b - 1]], axis=1)
     tail = np.concatenate([u[n_e - b + 1:], y[n_e - b + 1:]], axis=1)
     g, lag0 = _gram.experiment_gram(acc, head, tail, b=b)
@@ -480,17 +480,17 @@ def _ls_normal(u, y, lag0, aj, cj, lyap: bool) -> np.ndarray:
     p = n * m + l * m + n
     c2, q = max(1, _gram.LS_SUB), max(1, _gram.LS_SUBS)
     seg = _gram.seg_plan(c2 * q, n_e)  # two fixed shapes: a new record length recompiles at most once
-    # the initial carries are built on the host and transferred (no eager XLA programs)
-    x = jax.device_put(np.concatenate([np.zeros((m * l, n)), np.asarray(cj)], axis=0))
+    # the initial carries are host arrays, copied by the kernel's dispatch (no eager XLA programs)
+    x = np.concatenate([np.zeros((m * l, n)), np.asarray(cj)], axis=0)
     if lyap:
-        carry = (x, jax.device_put(np.zeros((l, m * n + n, m + 1))), jax.device_put(np.zeros((l, m * n + n))))
+        carry = (x, np.zeros((l, m * n + n, m + 1)), np.zeros((l, m * n + n)))
         carry = _gram.stream(
             lambda cr, bufs, nv: _gram.ls_lyap_segment(*cr, *bufs, nv, aj, cj, c2=c2, q=q),
             carry, [u, y], seg, 0, n_e)
         return np.asarray(_gram.ls_assemble(carry[1], carry[2], lag0, aj, cj))
     carry = _gram.stream(
         lambda cr, bufs, nv: _gram.ls_segment(*cr, *bufs, nv, aj, cj, c2=c2, q=q),
-        (x, jax.device_put(np.zeros((p + 1, p + 1)))), [u, y], seg, 0, n_e)
+        (x, np.zeros((p + 1, p + 1))), [u, y], seg, 0, n_e)
     return np.asarray(carry[1])
 
 
@@ -529,7 +529,7 @@ def _fit_bdx0(us, ys, lag0s, a: np.ndarray, c: np.ndarray, lyap: bool | None = N
         lyap = bool(np.min(np.abs(1.0 - np.outer(lam, lam))) > _LYAP_MARGIN)
     # jax.device_put, not jnp.asarray: a plain transfer compiles nothing
     aj, cj = jax.device_put(a), jax.device_put(c)
-    accs = [_ls_normal(u, y, jax.device_put(l0), aj, cj, lyap) for u, y, l0 in zip(us, ys, lag0s)]
+    accs = [_ls_normal(u, y, l0, aj, cj, lyap) for u, y, l0 in zip(us, ys, lag0s)]
     if not all(np.isfinite(acc).all() for acc in accs):
         raise SubspaceError(
             "non-finite values appeared while simulating the regressors for B, D and x0: the "
