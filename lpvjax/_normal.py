@@ -162,26 +162,67 @@ class NormalLevenbergMarquardt(optx.AbstractGaussNewton):
     """Levenberg-Marquardt for :func:`lpvjax._response.problem_residuals` whose damped Newton step
     comes from the per-test normal equations (:class:`NormalDampedNewton`).
 
+    Besides optimistix's Cauchy test (every parameter *and every residual* moved by less than
+    ``atol + rtol |.|``: on a campaign of 1e5 samples the residual part can take dozens of steps
+    that lower the cost by a few parts in a million), the solve stops when ``patience``
+    accepted steps in a row each lowered the cost by at most ``ftol`` of it (a stall test on
+    the cost, as in MINPACK's ``ftol``; ``ftol = 0`` switches it off).
+
     Args:
         prob: the problem (also to be passed as the solve's ``args``).
         rtol, atol: optimistix's Cauchy termination tolerances.
+        ftol, patience: the stall test on the cost (relative decrease per accepted step, and
+            how many such steps in a row end the solve).
         verbose: a ``**kwargs`` callable, called every step as optimistix's ``verbose`` hooks
             are (see :class:`optimistix.LevenbergMarquardt`), or ``False`` for none.
     """
 
     rtol: float
     atol: float
+    ftol: float
+    patience: int = eqx.field(static=True)
     norm: Callable[[PyTree], Array]
     descent: NormalDampedNewton
     search: optx.ClassicalTrustRegion
     verbose: Callable[..., None]
 
-    def __init__(self, prob: Problem, rtol: float, atol: float, verbose: Callable[..., None] | bool = False):
+    def __init__(self, prob: Problem, rtol: float, atol: float, verbose: Callable[..., None] | bool = False,
+                 *, ftol: float = 0.0, patience: int = 3):
         if not (callable(verbose) or verbose is False):
             raise TypeError("verbose must be a **kwargs callable or False.")
+        if not ftol >= 0.0:
+            raise ValueError(f"ftol must be >= 0 (0 switches the stall test off), got {ftol!r}.")
+        if isinstance(patience, bool) or not isinstance(patience, int) or patience < 1:
+            raise ValueError(f"patience must be a positive integer, got {patience!r}.")
         self.rtol = rtol
         self.atol = atol
+        self.ftol = ftol
+        self.patience = patience
         self.norm = optx.max_norm
         self.descent = NormalDampedNewton(prob)
         self.search = optx.ClassicalTrustRegion()
         self.verbose = verbose if callable(verbose) else _quiet
+
+    # The state is optimistix's, paired with the count of accepted steps in a row that stalled.
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        return super().init(fn, y, args, options, f_struct, aux_struct, tags), jnp.array(0)
+
+    def step(self, fn, y, args, options, state, tags):
+        inner, stalled = state
+        y_new, new, aux = super().step(fn, y, args, options, inner, tags)
+        accepted = new.num_accepted_steps > inner.num_accepted_steps
+        loss_old, loss_new = (0.5 * sum(jnp.sum(r ** 2) for r in jax.tree.leaves(s.f_info.residual))
+                              for s in (inner, new))
+        # the first accepted step compares with optimistix's zero placeholder: never a stall
+        small = (inner.num_accepted_steps > 0) & (loss_old - loss_new <= self.ftol * loss_new)
+        stalled = jnp.where(accepted, jnp.where(small, stalled + 1, 0), stalled)
+        stop = (self.ftol > 0) & (stalled >= self.patience)
+        new = eqx.tree_at(lambda s: s.terminate, new, new.terminate | stop)
+        return y_new, (new, stalled), aux
+
+    def terminate(self, fn, y, args, options, state, tags):
+        return super().terminate(fn, y, args, options, state[0], tags)
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return super().postprocess(fn, y, aux, args, options, state[0], tags, result)

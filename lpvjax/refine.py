@@ -95,6 +95,10 @@ class RefineOptions:
             offsets (hysteresis, OCV error) that a zero-state simulation then shows.
         max_steps: Levenberg-Marquardt step budget.
         rtol, atol: optimistix convergence tolerances (relative; absolute, in units of the cost).
+        ftol, patience: the solve also stops when ``patience`` accepted steps in a row each
+            lowered the cost by at most ``ftol`` of it (``ftol = 0``: only optimistix's test,
+            which asks every residual sample to stop moving; on a DFN campaign of 1.2e5 samples
+            that took 90 steps, the last 50 of them lowering the cost by 1e-4 of it in all).
         extrapolate: allow test temperatures outside the model's grid.
         interpolation: temperature interpolation of the refined model (``"arrhenius"`` or
             ``"linear"``, see :class:`~lpvjax.model.LPVModel`); ``None`` keeps the starting
@@ -115,6 +119,8 @@ class RefineOptions:
     max_steps: int = 100
     rtol: float = 1e-4
     atol: float = 1e-6
+    ftol: float = 1e-6
+    patience: int = 3
     extrapolate: bool = False
     interpolation: str | None = "arrhenius"
     progress: bool | Callable[[int, float], None] = False
@@ -257,7 +263,8 @@ def refine(
                                  smooth_temperature=opt.smooth_temperature,
                                  fit_initial_state=opt.fit_initial_state, fit_base=opt.fit_base)
     report = _print_progress if opt.progress is True else (opt.progress if callable(opt.progress) else None)
-    solver = NormalLevenbergMarquardt(prob, rtol=opt.rtol, atol=opt.atol, verbose=_Progress(report) if report else False)
+    solver = NormalLevenbergMarquardt(prob, rtol=opt.rtol, atol=opt.atol, verbose=_Progress(report) if report else False,
+                                      ftol=opt.ftol, patience=opt.patience)
     t0 = time.perf_counter()
     cost0, rms0 = (float(x) if x.ndim == 0 else np.asarray(x) for x in _cost_and_rms(params0, prob))
     try:

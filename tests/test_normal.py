@@ -81,6 +81,34 @@ def test_same_iterates_as_optimistix_levenberg_marquardt():
     np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-7, atol=1e-9)
 
 
+def test_the_stall_test_ends_the_solve_after_patience_small_steps():
+    """``ftol`` counts accepted steps that lower the cost by at most ``ftol`` of it; ``patience``
+    of them in a row end the solve, on the iterate of an unstalled solve at that step."""
+    truth = _truth()
+    tests = _tests(truth, [0.0, 30.0], n=1500)
+    free, prob = make_problem(to_params(_perturbed(truth), 2), make_batch(tests, OCV, None, False, truth), OCV)
+
+    def solve(max_steps, **kw):
+        solver = NormalLevenbergMarquardt(prob, rtol=1e-12, atol=1e-12, **kw)
+        sol = optx.least_squares(problem_residuals, solver, free, args=prob, max_steps=max_steps, throw=False)
+        return ravel_pytree(sol.value)[0], int(sol.stats["num_steps"]), sol.result
+
+    # ftol = 1: every accepted step after the first counts as stalled
+    y2, n2, res2 = solve(20, ftol=1.0, patience=2)
+    assert res2 == optx.RESULTS.successful
+    y_ref, n_ref, _ = solve(n2)  # the same number of steps without the stall test
+    np.testing.assert_allclose(np.asarray(y2), np.asarray(y_ref), rtol=1e-12, atol=1e-14)
+    assert n2 >= 3, n2  # the first accepted step never counts, then two stalled ones
+    y3, n3, _ = solve(20, ftol=1.0, patience=3)
+    assert n3 > n2
+    # ftol = 0 (the default of the solver) switches it off: the Cauchy test alone decides
+    _, n0, res0 = solve(n3)
+    assert n0 == n3 and res0 == optx.RESULTS.nonlinear_max_steps_reached
+    for bad in ({"ftol": -1.0}, {"patience": 0}, {"patience": 2.5}):
+        with pytest.raises(ValueError, match="ftol|patience"):
+            NormalLevenbergMarquardt(prob, rtol=1e-8, atol=1e-8, **bad)
+
+
 def test_second_refine_of_same_shapes_compiles_nothing():
     """A second ``refine`` on tests of the same shapes (other data, another start) reuses every
     compiled program: the solver's static parts hash the same from call to call."""
