@@ -62,8 +62,9 @@ QR_CHUNK = 256  # Hankel columns per QR update in the fallback path
 def seg_plan(chunk: int, n: int) -> int:
     """Segment length for a record of ``n`` samples: the largest multiple of ``chunk`` in
     ``SEG_SAMPLES``, or in ``SEG_SAMPLES // SHORT_SEGMENT_DIVISOR`` when ``n <= SEG_SAMPLES``
-    (at least one chunk).  Measured at ``n = 1e4`` (2 cores): the short segments take 0.8x
-    the time of one padded long segment; at ``1e6`` the short ones would cost 1.1x."""
+    (at least one chunk).  Measured at ``n = 1e4`` (2 cores): the short segments take 0.9x
+    the time of one padded long segment (identify, min and median of 40 calls); at ``1e6`` the
+    short ones would cost 1.1x."""
     chunk = max(1, int(chunk))
     cap = SEG_SAMPLES if n > SEG_SAMPLES else SEG_SAMPLES // max(1, int(SHORT_SEGMENT_DIVISOR))
     return max(chunk, cap // chunk * chunk)
@@ -75,7 +76,7 @@ def block_plan(b: int, d: int) -> tuple[int, int]:
     ``s`` minimises the work ``(J + 1) s`` (``J = ceil((b - 1) / s)``) over the blocks whose
     GEMMs have at least :data:`GEMM_ROWS` rows (``s d >= GEMM_ROWS``), the longest on a tie;
     ``s = b`` (two products) when ``b d`` is below that.  Measured on 2 cores, ``d = 21``:
-    ``b = 20`` -> ``s = 7`` (0.8x the time of ``s = b``), ``b = 80`` -> ``s = 8`` (0.3x).
+    ``b = 20`` -> ``s = 7`` (0.9x the time of ``s = b``), ``b = 80`` -> ``s = 8`` (0.3x).
     """
     lo = max(1, -(-int(GEMM_ROWS) // d))
     if lo >= b:
