@@ -9,8 +9,9 @@ Runs ``load_campaign`` (or the synthetic generator), ``fit_campaign``,
 ``validate_campaign`` and optionally ``refine`` twice in one process: the first
 pass is cold (empty in-memory compile cache; the persistent cache is turned off
 for this script), the second warm.  Each stage is timed by wrapping the function
-that implements it; a stage called inside another is counted in both (the table
-is inclusive).  Compilations are counted from JAX's
+that implements it, up to the moment its device results are ready (JAX dispatch is
+asynchronous); a stage called inside another is counted in both (the table is
+inclusive).  Compilations are counted from JAX's
 ``/jax/core/compile/backend_compile_duration`` events, attributed to the
 innermost stage running.
 """
@@ -72,7 +73,9 @@ def _wrap(label, owner, name):
         _stack.append(label)
         t0 = time.perf_counter()
         try:
-            return fn(*a, **k)
+            # wait for the stage's device results: JAX dispatch is asynchronous, and otherwise
+            # a stage that only dispatches (the Gram) would show its compute in the next one
+            return jax.block_until_ready(fn(*a, **k))
         finally:
             seconds[label] += time.perf_counter() - t0
             calls[label] += 1
