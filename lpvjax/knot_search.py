@@ -85,6 +85,26 @@ class KnotSearch:
     normals: dict[float, tuple[BranchNormals, ...]]
 
 
+def _grown_normals(prev: BranchNormals, filt: np.ndarray, y: np.ndarray, old_of: np.ndarray,
+                   fresh: np.ndarray, same: np.ndarray) -> BranchNormals:
+    """:func:`lpvjax.physical.branch_normals` of the regressors ``filt`` that grew from ``prev``'s:
+    the blocks among the columns ``same`` (at ``old_of[same]`` in ``prev``) are copied, those
+    of the ``fresh`` columns formed; the initial-state blocks do not depend on the channels."""
+    phi_b = -filt.reshape(-1, y.size).T
+    cols = phi_b.shape[1]
+    new = phi_b[:, fresh]
+    cross = new.T @ phi_b  # (fresh, all)
+    g_bb = np.empty((cols, cols))
+    g_bb[np.ix_(same, same)] = prev.g_bb[np.ix_(old_of[same], old_of[same])]
+    g_bb[fresh, :] = cross
+    g_bb[:, fresh] = cross.T
+    h_b = np.empty(cols)
+    h_b[same], h_b[fresh] = prev.h_b[old_of[same]], new.T @ y
+    g_bx = np.empty((cols, prev.xcol.shape[1]))
+    g_bx[same], g_bx[fresh] = prev.g_bx[old_of[same]], new.T @ prev.xcol
+    return BranchNormals(phi_b, prev.xcol, g_bb, h_b, g_bx, prev.gi, prev.h_x, prev.y_rest)
+
+
 class _Temperature:
     """One temperature's normal equations over every channel a knot set may use, formed once.
 
@@ -118,6 +138,15 @@ class _Temperature:
         kept = [(d * g1 + c, np.arange(n) * 2 * g1_old + d * g1_old + old_names.index(k))
                 for d in range(2) for c, k in enumerate(names) if k in old_names]
 
+        # on a rebuild, the Gram blocks among kept columns are taken from the previous ones too
+        # (they are the same products); only the rows of the new columns are formed
+        m_all = 2 * g1
+        old_of = np.full(n * m_all, -1)  # phi_b column -> its column in the previous phi_b (-1: new)
+        for col, src in kept:
+            old_of[np.arange(n) * m_all + col] = src
+        fresh = np.flatnonzero(old_of < 0)
+        same = np.flatnonzero(old_of >= 0)
+
         def blocks(e: int, rec: Record):
             mu = scheduling_input(rec.current_a, rec.z, hinge)  # (N, 2 (len(keys) + 1)), direction-major
             filt = np.empty((n, 2 * g1, rec.y.size))
@@ -125,7 +154,10 @@ class _Temperature:
                 filt[:, new_cols] = branch_filter(mu[:, new_cols], self.lam)
             for col, src in kept:
                 filt[:, col] = -previous[e].phi_b[:, src].T
-            self.normals.append(branch_normals(mu, rec.y, self.lam, filt))
+            if previous:
+                self.normals.append(_grown_normals(previous[e], filt, rec.y, old_of, fresh, same))
+            else:
+                self.normals.append(branch_normals(mu, rec.y, self.lam, filt))
             return self.normals[-1].with_feedthrough(mu, rec.y)
 
         self.S, self.r, self.yy, self.schur = eliminate_initial_states(

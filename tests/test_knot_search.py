@@ -135,3 +135,23 @@ def test_the_searchs_normals_on_the_chosen_knots_are_those_formed_on_them():
     assert a.rms_mv[25.0] == pytest.approx(b.rms_mv[25.0], rel=1e-9) and a.fractions == b.fractions
     with pytest.raises(LpvjaxError, match="normal-equation blocks at 25 degC"):
         identify_kinetics({25.0: prepared}, {25.0: model}, normals={25.0: found.normals[25.0][:1]})
+
+
+def test_a_rebuild_with_more_knots_equals_a_fresh_build_on_them():
+    """The search's rebuild (more knots: the kept channels' filters and Gram blocks are copied,
+    only the new ones formed) gives every record's blocks and the summed normal equations of a
+    build made directly on the grown knot set, with two branches and two records."""
+    from lpvjax.knot_search import _Temperature
+
+    recs = [_record(kink=0.45, seed=11), _record(kink=0.55, seed=12)]
+    lam = np.array([np.exp(-DT_S / 15.0), np.exp(-DT_S / 200.0)])
+    grown = _Temperature(recs, lam, [0.2, 0.5, 0.8])
+    grown._channels(np.array([0.35, 0.5, 0.65]))  # two new knots: a rebuild
+    assert grown.keys == [0.2, 0.35, 0.5, 0.65, 0.8]
+    fresh = _Temperature(recs, lam, grown.keys)
+    for a, b in zip(grown.normals, fresh.normals):
+        for name in ("phi_b", "g_bb", "h_b", "g_bx", "gi", "h_x"):
+            x, y = getattr(a, name), getattr(b, name)
+            assert x.shape == y.shape and np.allclose(x, y, rtol=1e-12, atol=1e-12 * np.abs(y).max()), name
+    assert np.allclose(grown.S, fresh.S, rtol=1e-12, atol=1e-12 * np.abs(fresh.S).max())
+    assert np.allclose(grown.r, fresh.r, rtol=1e-12, atol=1e-12 * np.abs(fresh.r).max())
