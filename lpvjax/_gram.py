@@ -128,7 +128,7 @@ def segments(arrays, seg_len: int, overlap: int, n: int):
 
 
 def stream(step, carry, arrays, seg_len: int, overlap: int, n: int):
-    """``carry = step(carry, device_buffers, n_valid)`` over the segments of a record.
+    """``carry = step(carry, buffers, n_valid)`` over the segments of a record (host buffers).
 
     The host buffers go to the jitted ``step`` as they are: its C++ dispatch copies them
     (cheaper than a Python-level ``jax.device_put`` per buffer).  At most two segments live

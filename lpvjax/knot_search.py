@@ -85,11 +85,12 @@ class KnotSearch:
     normals: dict[float, tuple[BranchNormals, ...]]
 
 
-def _grown_normals(prev: BranchNormals, filt: np.ndarray, y: np.ndarray, old_of: np.ndarray,
-                   fresh: np.ndarray, same: np.ndarray) -> BranchNormals:
+def _grown_normals(prev: BranchNormals, filt: np.ndarray, y: np.ndarray, old_of: np.ndarray) -> BranchNormals:
     """:func:`lpvjax.physical.branch_normals` of the regressors ``filt`` that grew from ``prev``'s:
-    the blocks among the columns ``same`` (at ``old_of[same]`` in ``prev``) are copied, those
-    of the ``fresh`` columns formed; the initial-state blocks do not depend on the channels."""
+    the blocks among the kept columns (column ``c`` was ``old_of[c]`` in ``prev``; ``-1``: new)
+    are copied, those of the new columns formed; the initial-state blocks do not depend on the
+    channels."""
+    fresh, same = np.flatnonzero(old_of < 0), np.flatnonzero(old_of >= 0)
     phi_b = -filt.reshape(-1, y.size).T
     cols = phi_b.shape[1]
     new = phi_b[:, fresh]
@@ -144,8 +145,6 @@ class _Temperature:
         old_of = np.full(n * m_all, -1)  # phi_b column -> its column in the previous phi_b (-1: new)
         for col, src in kept:
             old_of[np.arange(n) * m_all + col] = src
-        fresh = np.flatnonzero(old_of < 0)
-        same = np.flatnonzero(old_of >= 0)
 
         def blocks(e: int, rec: Record):
             mu = scheduling_input(rec.current_a, rec.z, hinge)  # (N, 2 (len(keys) + 1)), direction-major
@@ -155,7 +154,7 @@ class _Temperature:
             for col, src in kept:
                 filt[:, col] = -previous[e].phi_b[:, src].T
             if previous:
-                self.normals.append(_grown_normals(previous[e], filt, rec.y, old_of, fresh, same))
+                self.normals.append(_grown_normals(previous[e], filt, rec.y, old_of))
             else:
                 self.normals.append(branch_normals(mu, rec.y, self.lam, filt))
             return self.normals[-1].with_feedthrough(mu, rec.y)

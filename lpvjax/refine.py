@@ -127,6 +127,15 @@ class RefineOptions:
     fit_base: bool = True
     trim_knee: bool = True
 
+    def __post_init__(self):
+        ftol, patience = self.ftol, self.patience
+        if isinstance(ftol, bool) or not isinstance(ftol, (int, float)) or not ftol >= 0.0:
+            raise DataError(f"RefineOptions: ftol={ftol!r:.40} is invalid; give a relative cost decrease >= 0 "
+                            "(e.g. 1e-6; 0 switches the stall test off).")
+        if isinstance(patience, bool) or not isinstance(patience, int) or patience < 1:
+            raise DataError(f"RefineOptions: patience={patience!r:.40} is invalid; give a whole number of "
+                            "LM steps >= 1 (e.g. 3).")
+
     def with_(self, **changes) -> RefineOptions:
         """A copy with ``changes`` (field names of this class; anything else is a ``TypeError``)."""
         return dataclasses.replace(self, **changes) if changes else self

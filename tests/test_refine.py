@@ -124,6 +124,16 @@ def test_status_is_a_string_enumeration():
     assert RefineOptions().with_(max_steps=3) == RefineOptions(max_steps=3)
 
 
+def test_a_bad_stall_setting_is_an_error_naming_it():
+    for bad, name in (({"ftol": -1e-6}, "ftol"), ({"ftol": float("nan")}, "ftol"), ({"ftol": "1e-6"}, "ftol"),
+                      ({"patience": 0}, "patience"), ({"patience": 2.5}, "patience"), ({"patience": True}, "patience")):
+        with pytest.raises(LpvjaxError, match=f"RefineOptions: {name}=.* is invalid"):
+            RefineOptions(**bad)
+        with pytest.raises(LpvjaxError, match=name):
+            RefineOptions().with_(**bad)
+    assert RefineOptions(ftol=0.0, patience=1).ftol == 0.0
+
+
 def test_refine_bad_input():
     truth = _truth()
     tests = _tests(truth, [0.0], n=600)
