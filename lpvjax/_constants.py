@@ -10,3 +10,7 @@ KELVIN = 273.15
 #: Index of the current direction in every direction-dependent array of lpvjax (models, circuits,
 #: tables): 0 charge (current < 0), 1 discharge (current > 0, positive by convention).
 CHARGE, DISCHARGE = 0, 1
+
+#: Currents below this C-rate count as rest (a cycler's noise at rest), not as load: in
+#: :mod:`lpvjax.coverage` (which directions a test excites) and :mod:`lpvjax.localise`.
+REST_C_RATE = 0.01

@@ -22,13 +22,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._constants import REST_C_RATE as REST_C_RATE
 from .data import Test, soc
 from .errors import DataError, LpvjaxError
 from .isothermal import DIRECTIONS, IsothermalModel
 from .scheduling import node_matrix
 
-#: Currents below this C-rate are rest (sensor noise), not excitation of a direction.
-REST_C_RATE = 0.01
 #: A knot must lie this far (SoC fraction) below the highest SoC reached in each direction.
 KNOT_MARGIN = 0.02
 

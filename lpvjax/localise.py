@@ -43,6 +43,7 @@ from typing import Literal
 import equinox as eqx
 import numpy as np
 
+from ._constants import REST_C_RATE
 from .errors import DataError, LpvjaxError
 
 __all__ = [
@@ -589,7 +590,7 @@ def localise(
     *,
     soc_bands: float | Sequence[float] = 0.1,
     c_rate_edges: Sequence[float] = (0.5, 1.0, 2.0),
-    rest_c_rate: float = 1e-3,
+    rest_c_rate: float = REST_C_RATE,
     rest_current_a: float = 1e-3,
     since_edges_s: Sequence[float] = (10.0, 100.0, 1000.0),
     frequency_edges_hz: Sequence[float] = (1e-3, 1e-2, 1e-1),
@@ -608,7 +609,9 @@ def localise(
       0-10 %, ..., 90-100 %) or the band edges (fractions).  A band is
       ``[lo, hi)``, the last ``[lo, hi]``; rows ``"SoC < ..."`` / ``"SoC > ..."``
       appear only if samples fall outside the edges.
-    - ``current``: ``rest`` (``|i| < rest_c_rate * capacity``, default 1e-3 C),
+    - ``current``: ``rest`` (``|i| < rest_c_rate * capacity``, default C/100, the rest level
+      of :mod:`lpvjax.coverage` too: a cycler's current noise at rest, e.g. 5 mA on a 2.3 Ah
+      cell, stays below it),
       then ``charge`` (i < 0) and ``discharge`` (i > 0) each in the C-rate
       bins ``< e0, e0-e1, ..., > e_last`` of ``c_rate_edges`` (C-rate =
       ``|i| / capacity_ah``; a bin is ``[lo, hi)``).  Records without a

@@ -306,3 +306,21 @@ def test_format_to_dict_and_zero_residual(charge_low_soc):
     assert all(math.isnan(row.share) for row in zero["soc"])
     json.dumps(zero.to_dict(), allow_nan=False)
     assert "none: no part of the data stands out" in zero.format()
+
+
+def test_a_cyclers_current_noise_at_rest_is_rest():
+    """5 mA of current noise at rest on a 2.3 Ah cell (0.002 C, as the DFN campaigns have) is rest.
+
+    At the former default threshold of 1e-3 C two thirds of those samples counted as load, and their
+    noise restarted the time since the last direction change at nearly every sample."""
+    rng = np.random.default_rng(3)
+    cap, n_rest, n_load = 2.3, 600, 300
+    i = np.concatenate([np.full(n_load, 2.3), np.zeros(n_rest), np.full(n_load, -2.3), np.zeros(n_rest)])
+    i = i + 5e-3 * rng.standard_normal(i.size)
+    loc = localise([_record(np.full(i.size, 1e-3), i, np.full(i.size, 0.5), capacity_ah=cap)])
+    assert loc.row("rest_load", "rest").n == 2 * n_rest
+    since = {row.label: row.n for row in loc["since_direction_change"]}
+    # every rest sample keeps the direction of the load before it: 0 ... 899 s after each change
+    assert since == {"< 10 s": 20, "10-100 s": 180, "100-1000 s": 1600, "> 1000 s": 0}
+    old = localise([_record(np.full(i.size, 1e-3), i, np.full(i.size, 0.5), capacity_ah=cap)], rest_c_rate=1e-3)
+    assert old.row("rest_load", "rest").n < 0.5 * 2 * n_rest  # the threshold the default replaced
