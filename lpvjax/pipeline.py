@@ -10,6 +10,7 @@ isothermal models into an :class:`~lpvjax.model.LPVModel`;
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections import Counter
 from collections.abc import Callable, Sequence
 
@@ -21,7 +22,7 @@ from ._lapack_threads import single_thread_lapack
 from .campaign import Campaign
 from .coverage import KNOT_MARGIN, Coverage, excited_range, expand_knots, identifiable_knots, tie_uncovered
 from .data import Test
-from .errors import DataError, ExcitationError, FitError, LpvjaxError, OrderError
+from .errors import DataError, DataWarning, ExcitationError, FitError, LpvjaxError, OrderError
 from .effects import ButlerVolmer, ExtendedModel
 from .isothermal import (IdentifyOptions, IsothermalModel, IsothermalResult, Prepared, identify_isothermal, prepare,
                          rms_per_test_mv)
@@ -244,6 +245,7 @@ def fit_campaign(
         return tuple(t for t in fit_tests if abs(t.temperature_c - temp) < 1e-9)
 
     temps = sorted({t.temperature_c for t in fit_tests})
+    _check_ocv_temperatures(ocv, temps, campaign)
     # each temperature is identified on the knots its data excite (cold tests stop early)
     covered = {temp: excited_range(select(temp)) for temp in temps}
     knots = validate_knots(soc_knots) if soc_knots is not None else _union_knots(covered)
@@ -471,6 +473,32 @@ def _ties_that_fit(
     return tuple(iso), tuple(coverage)
 
 
+#: A fit test this far (K) from the one temperature of an OCV table gets the warning of
+#: :func:`_check_ocv_temperatures` (an entropic dOCV/dT of 0.1-1 mV/K makes 0.5-5 mV there).
+OCV_TEMPERATURE_GAP_K = 5.0
+
+
+def _check_ocv_temperatures(ocv: OCVTable, temps: Sequence[float], campaign: Campaign) -> None:
+    """Warn when the OCV table holds one temperature and fit tests lie more than
+    :data:`OCV_TEMPERATURE_GAP_K` from it: the OCV's change with temperature is then in no model."""
+    t_ocv = np.asarray(ocv.temperature_c, np.float64)
+    if t_ocv.size != 1:
+        return
+    far = [t for t in temps if abs(t - float(t_ocv[0])) > OCV_TEMPERATURE_GAP_K]
+    if not far:
+        return
+    warnings.warn(
+        f"{campaign.path or 'the campaign'}: the OCV table holds one temperature ({float(t_ocv[0]):g} degC) and "
+        f"the fit tests at {', '.join(f'{t:g}' for t in far)} degC lie more than {OCV_TEMPERATURE_GAP_K:g} K "
+        "from it. A cell's OCV changes with temperature (an entropic dOCV/dT, typically 0.1-1 mV/K); this "
+        "model does not carry it, and its slowest branch may absorb the offset in the fit tests without "
+        "predicting it elsewhere. Measure the OCV at those temperatures, or test for the term: lpvjax "
+        "diagnose MODEL CAMPAIGN --candidates ocv_temperature.",
+        DataWarning,
+        stacklevel=3,
+    )
+
+
 #: R0 rising with temperature by more than this factor between neighbouring temperatures is suspicious.
 R0_RISE_FACTOR = 1.5
 
@@ -484,10 +512,6 @@ def check_temperature_labels(model: LPVModel, campaign: Campaign | None = None, 
     labels in campaign.json (or a bad test).  The warning names the two
     temperatures and their fit tests.  Identification is not changed.
     """
-    import warnings
-
-    from .errors import DataWarning
-
     temps = np.asarray(model.temperatures_c, np.float64)
     knots = np.asarray(model.knots, np.float64)
     basis = np.concatenate([[1.0], np.maximum(soc - knots, 0.0)])

@@ -1,11 +1,14 @@
 """Campaign-level steps: default knots, common order, validation scores."""
 
+import warnings
+
 import equinox as eqx
 import numpy as np
 import pytest
 
 from lpvjax.data import make_test
-from lpvjax.errors import LpvjaxError
+from lpvjax.errors import DataWarning, LpvjaxError
+from lpvjax.ocv import OCVTable
 from lpvjax.pipeline import default_knots, fit_campaign, validate_campaign
 from lpvjax.synthetic import make_campaign
 
@@ -61,6 +64,20 @@ def test_fit_campaign_common_order_and_validation():
     no_fit = eqx.tree_at(lambda x: x.tests, c, c.select(role="validate"))
     with pytest.raises(LpvjaxError, match="no dataset with role 'fit'"):
         fit_campaign(no_fit)
+
+
+def test_an_ocv_table_of_one_temperature_far_from_the_fit_tests_is_a_warning_that_names_the_check():
+    c = make_campaign(temperatures=(15.0, 35.0), seed=5)
+    quick = dict(order=2, kinetics=False, knot_search=False)
+    with warnings.catch_warnings():  # the OCV at both temperatures: no such warning
+        warnings.simplefilter("error", DataWarning)
+        fit_campaign(c, **quick)
+    one = OCVTable(c.ocv.soc, np.array([25.0]), np.asarray(c.ocv.ocv_v).mean(axis=0, keepdims=True))
+    with pytest.warns(DataWarning, match=r"one temperature \(25 degC\).*15, 35 degC.*--candidates ocv_temperature"):
+        fit_campaign(eqx.tree_at(lambda x: x.ocv, c, one), **quick)
+    near = OCVTable(c.ocv.soc, np.array([19.0]), np.asarray(c.ocv.ocv_v)[:1])
+    with pytest.warns(DataWarning, match=r"at 35 degC lie more than 5 K"):  # 15 degC is within 5 K of 19 degC
+        fit_campaign(eqx.tree_at(lambda x: x.ocv, c, near), **quick)
 
 
 def test_identify_options_equal_keywords():
