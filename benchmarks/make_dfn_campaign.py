@@ -6,6 +6,7 @@
     python benchmarks/make_dfn_campaign.py OUT --variant entropic   # dU/dT, OCV measured at 25 degC only
     python benchmarks/make_dfn_campaign.py OUT --cell Chen2020      # NMC811 (LG M50)
     python benchmarks/make_dfn_campaign.py OUT --protocol hppc,drive --temperatures 10,25,40
+    python benchmarks/make_dfn_campaign.py OUT --protocol hppc:fit,drive   # fit on HPPC tests, drive cycles held out
 
 The paper's protocol (step tests 90 -> 10 %% SoC for fitting, capped at 1 C at or below
 0 degC; 2-3 C pulses 90 -> 50 %% at 15-45 degC for validation), 1 mV / 5 mA noise, 1 s
@@ -31,7 +32,9 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default="DFN", choices=("DFN", "SPMe", "SPM"))
     ap.add_argument("--temperatures", default="-5,0,5,15,25,35,45", help="degC, comma-separated")
     ap.add_argument("--protocol", default="paper",
-                    help=f"'paper' or a comma-separated list of {sorted(PROTOCOLS)} (default paper)")
+                    help=f"'paper' or a comma-separated list of {sorted(PROTOCOLS)}, each with an optional "
+                         "':fit' or ':validate' that overrides its default role (step: fit, the others: "
+                         "validate), e.g. 'hppc:fit,drive' (default paper)")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--dt", type=float, default=1.0, help="sampling period (s)")
     ap.add_argument("--start-soc", type=float, default=None,
@@ -42,7 +45,13 @@ def main(argv=None) -> int:
     if args.protocol == "paper":
         protocols = paper_protocol(temps)
     else:
-        protocols = tuple(Protocol(k.strip(), temps) for k in args.protocol.split(","))
+        protocols = []
+        for item in args.protocol.split(","):
+            kind, _, role = item.strip().partition(":")  # 'hppc:fit' overrides the default role
+            if role and role not in ("fit", "validate"):
+                ap.error(f"--protocol {item.strip()!r}: the role after ':' is 'fit' or 'validate'")
+            protocols.append(Protocol(kind, temps, role or None))
+        protocols = tuple(protocols)
     if args.start_soc is not None:
         protocols = tuple(
             Protocol(p.kind, p.temperatures_c, p.role, {**p.options, "start_soc": args.start_soc}
