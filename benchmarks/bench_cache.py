@@ -3,6 +3,7 @@
 
     python benchmarks/bench_cache.py                              # lpvjax fit, the demo campaign
     python benchmarks/bench_cache.py --command validate
+    python benchmarks/bench_cache.py --refine                     # lpvjax fit --refine
     python benchmarks/bench_cache.py --command demo
     python benchmarks/bench_cache.py --campaign ../shared/data/plett_a123 --repeats 2
 
@@ -67,9 +68,12 @@ def main(argv=None) -> int:
     ap.add_argument("--campaign", help="campaign folder (default: the demo's synthetic campaign, written to a "
                     "temporary folder)")
     ap.add_argument("--repeats", type=int, default=1, help="pairs of runs, each with its own empty cache")
+    ap.add_argument("--refine", action="store_true", help="with --command fit: lpvjax fit --refine")
     args = ap.parse_args(argv)
     if args.repeats < 1:
         ap.error(f"--repeats {args.repeats}: give a whole number >= 1")
+    if args.refine and args.command != "fit":
+        ap.error("--refine applies to --command fit only")
     if args.campaign is not None and args.command == "demo":
         ap.error("--campaign does not apply to --command demo (the demo writes its own campaign)")
     if args.campaign is not None and not (Path(args.campaign) / "campaign.json").is_file():
@@ -84,7 +88,7 @@ def main(argv=None) -> int:
         model = tmp / "model.json"
         if args.command == "validate":
             _run(["fit", campaign, "-o", str(model)], tmp / "cache-for-the-model")
-        command = {"fit": ["fit", campaign, "-o", str(model)], "validate": ["validate", str(model), campaign],
+        command = {"fit": ["fit", campaign, "-o", str(model)] + (["--refine"] if args.refine else []), "validate": ["validate", str(model), campaign],
                    "demo": ["demo", "-o", str(tmp / "demo")]}[args.command]
         print(f"lpvjax {' '.join(command)}   (load average {os.getloadavg()[0]:.2f} at start)")
         head = (f"{'repeat':>6} {'run':>6} {'wall s':>7} {'import s':>8} {'command s':>9} {'programs':>8} "
