@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import sys
@@ -175,7 +176,7 @@ def _fit_context(campaign, temperature: float | None, e: Exception) -> str:
 
 def cmd_fit(args) -> int:
     from .campaign import load_campaign
-    from .pipeline import fit_campaign
+    from .pipeline import c_rate_reach, fit_campaign
     from .serialization import save_model
 
     out = check_output_file(args.output)
@@ -232,6 +233,7 @@ def cmd_fit(args) -> int:
             "kinetics": fit.kinetics,
             "borrowed_time_constants": list(fit.borrowed),
             "knot_search": list(fit.knot_search),
+            "fit_c_rate_max": c_rate_reach(campaign.select(role="fit")),
         }
 
     model, kind, status, message = fit.model, "subspace", None, None
@@ -297,6 +299,22 @@ def _warn_capacity(meta: dict, campaign, model_path) -> None:
                 DataWarning,
                 stacklevel=2,
             )
+
+
+def _fit_reach(meta: dict) -> dict | None:
+    """The model file's ``fit_c_rate_max`` (:func:`lpvjax.pipeline.c_rate_reach` of its fit tests), or
+    None when it has none or it is malformed (then the campaign's own fit tests stand in)."""
+    reach = meta.get("fit_c_rate_max")
+    if not isinstance(reach, dict) or not reach:
+        return None
+    for temp, d in reach.items():
+        if not isinstance(temp, str) or not isinstance(d, dict):
+            return None
+        for k in ("charge", "discharge"):
+            v = d.get(k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0.0 <= float(v) < math.inf):
+                return None
+    return reach
 
 
 #: Why a score can be null in ``validate --json``.
@@ -398,7 +416,7 @@ def cmd_validate(args) -> int:
     campaign = load_campaign(args.campaign, allow_outside=args.allow_outside, progress=_say)
     _warn_capacity(meta, campaign, args.model)
     _say(f"simulating {sum(t.role in ('fit', 'validate') for t in campaign.tests)} fit/validate tests ...")
-    scores = validate_campaign(model, campaign, extrapolate=args.extrapolate)
+    scores = validate_campaign(model, campaign, extrapolate=args.extrapolate, fit_reach=_fit_reach(meta))
     if args.json:
         doc = json_safe({"tests": [s.as_dict() for s in scores]}, _SCORE_REASONS)
         print(json.dumps(doc, indent=1, allow_nan=False))

@@ -578,13 +578,81 @@ def rms_errors(model: LPVModel, test: Test, ocv: OCVTable, *, extrapolate: bool 
                      0.0 if at is None else at.trimmed_s)
 
 
+#: A test whose C-rate in a direction exceeds the fit tests' by more than this fraction is
+#: named by :func:`check_current_reach`.
+CURRENT_REACH_MARGIN = 0.1
+
+
+def c_rate_reach(tests: Sequence[Test]) -> dict[str, dict[str, float]]:
+    """The largest C-rate (``|i| / capacity_ah``) of ``tests`` in each direction, per temperature.
+
+    Returns ``{"25": {"charge": 1.5, "discharge": 2.0}, ...}`` (keys: the soak temperature in
+    degC as text, JSON-ready; a direction a temperature's tests never take is 0).
+    """
+    out: dict[str, dict[str, float]] = {}
+    for t in tests:
+        c = np.asarray(t.current_a, np.float64) / t.capacity_ah
+        d = out.setdefault(f"{t.temperature_c:g}", {"charge": 0.0, "discharge": 0.0})
+        d["charge"] = max(d["charge"], float(-c.min(initial=0.0)))
+        d["discharge"] = max(d["discharge"], float(c.max(initial=0.0)))
+    return out
+
+
+def _reach_at(reach: dict, temperature_c: float) -> dict[str, float] | None:
+    at = reach.get(f"{temperature_c:g}")
+    if at is not None:
+        return at
+    if not reach:
+        return None
+    return {k: max(float(v[k]) for v in reach.values()) for k in ("charge", "discharge")}
+
+
+def check_current_reach(tests: Sequence[Test], reach: dict, where: str = "the campaign") -> tuple[str, ...]:
+    """Warn (:class:`~lpvjax.errors.DataWarning`) about ``tests`` driven beyond the fit tests' C-rates.
+
+    ``reach`` is :func:`c_rate_reach` of the tests a model was fitted on.  A test whose largest
+    C-rate in a direction exceeds the fit tests' at its temperature (or at any temperature, when
+    none was fitted at its own) by more than :data:`CURRENT_REACH_MARGIN` is simulated in
+    current the model never saw: how its over-voltage grows with current there (charge-transfer
+    kinetics) is an extrapolation.  Returns one line per such test (empty if none); one warning
+    lists them all.
+    """
+    lines = []
+    for t in tests:
+        ref = _reach_at(reach, t.temperature_c)
+        if ref is None:
+            continue
+        own = c_rate_reach([t])[f"{t.temperature_c:g}"]
+        beyond = [f"{k} {own[k]:.2g} C against {float(ref[k]):.2g} C" for k in ("discharge", "charge")
+                  if own[k] > (1.0 + CURRENT_REACH_MARGIN) * float(ref[k]) and own[k] > 0.05]
+        if beyond:
+            lines.append(f"{t.source.rsplit('/', 1)[-1]} ({t.temperature_c:g} degC): {', '.join(beyond)}")
+    if lines:
+        warnings.warn(
+            f"{where}: {len(lines)} test(s) reach C-rates beyond those of the fit tests at their temperature "
+            f"({'; '.join(lines)}). The model's current dependence was identified below those rates, so its "
+            "error there is extrapolation in current; add fit tests that reach them to identify it.",
+            DataWarning,
+            stacklevel=3,
+        )
+    return tuple(lines)
+
+
 def validate_campaign(
-    model: LPVModel, campaign: Campaign, *, extrapolate: bool = False, roles: Sequence[str] = ("fit", "validate")
+    model: LPVModel, campaign: Campaign, *, extrapolate: bool = False, roles: Sequence[str] = ("fit", "validate"),
+    fit_reach: dict | None = None,
 ) -> list[TestScore]:
-    """RMS errors of ``model`` on every test of ``campaign`` with one of ``roles``."""
+    """RMS errors of ``model`` on every test of ``campaign`` with one of ``roles``.
+
+    The held-out (``validate``) tests driven beyond the C-rates the model was fitted on get a
+    warning (:func:`check_current_reach`); ``fit_reach`` is :func:`c_rate_reach` of the model's
+    fit tests (the model file's ``fit_c_rate_max``), by default that of this campaign's fit tests.
+    """
     ocv = campaign_ocv(campaign)
     tests = [t for t in campaign.tests if t.role in roles]
     check_temperatures(model, [t.temperature_c for t in tests], extrapolate=extrapolate, what=campaign.path or "campaign")
+    reach = fit_reach if fit_reach is not None else c_rate_reach(campaign.select(role="fit"))
+    check_current_reach([t for t in tests if t.role == "validate"], reach, campaign.path or "the campaign")
     return [rms_errors(model, t, ocv, extrapolate=extrapolate) for t in tests]
 
 

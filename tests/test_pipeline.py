@@ -9,7 +9,7 @@ import pytest
 from lpvjax.data import make_test
 from lpvjax.errors import DataWarning, LpvjaxError
 from lpvjax.ocv import OCVTable
-from lpvjax.pipeline import default_knots, fit_campaign, validate_campaign
+from lpvjax.pipeline import c_rate_reach, check_current_reach, default_knots, fit_campaign, validate_campaign
 from lpvjax.synthetic import make_campaign
 
 
@@ -78,6 +78,30 @@ def test_an_ocv_table_of_one_temperature_far_from_the_fit_tests_is_a_warning_tha
     near = OCVTable(c.ocv.soc, np.array([19.0]), np.asarray(c.ocv.ocv_v)[:1])
     with pytest.warns(DataWarning, match=r"at 35 degC lie more than 5 K"):  # 15 degC is within 5 K of 19 degC
         fit_campaign(eqx.tree_at(lambda x: x.ocv, c, near), **quick)
+
+
+def test_held_out_tests_beyond_the_fit_tests_c_rates_are_named():
+    c = make_campaign(temperatures=(15.0, 35.0), seed=5)
+    reach = c_rate_reach(c.select(role="fit"))
+    assert set(reach) == {"15", "35"}
+    for d in reach.values():  # the synthetic steps: up to 2 C on discharge, 1.5 C on charge
+        assert 1.8 < d["discharge"] <= 2.0 and 1.4 < d["charge"] <= 1.5
+    assert check_current_reach(c.select(role="fit"), reach) == ()  # the fit tests themselves: nothing
+    fit = fit_campaign(c, order=2, kinetics=False, knot_search=False)
+    with pytest.warns(DataWarning, match=r"2 test\(s\) reach C-rates beyond.*pulse_15C.csv \(15 degC\): "
+                                         r"discharge 4\.5 C against 2 C, charge 4 C against 1\.5 C; pulse_35C"):
+        scores = validate_campaign(fit.model, c)
+    assert len(scores) == 4
+    # the model file's record of its fit tests stands in for the campaign's own
+    wide = {k: {"charge": 5.0, "discharge": 5.0} for k in reach}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DataWarning)
+        validate_campaign(fit.model, c, fit_reach=wide)
+    # a temperature without fit tests is judged against the largest rates of any
+    with pytest.warns(DataWarning, match="pulse_15C.csv"):
+        lines = check_current_reach([eqx.tree_at(lambda t: t.temperature_c, c.select(role="validate")[0], 25.0)],
+                                    reach)
+    assert len(lines) == 1 and lines[0].startswith("pulse_15C.csv (25 degC): discharge 4.5 C against 2 C")
 
 
 def test_identify_options_equal_keywords():
