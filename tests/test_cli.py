@@ -42,6 +42,26 @@ def doc_meta(model):
     return json.loads(model.read_text())["metadata"]
 
 
+def test_validate_names_tests_beyond_the_fitted_c_rates_from_the_model_file(small_campaign, fitted, tmp_path, capsys):
+    reach = doc_meta(fitted)["fit_c_rate_max"]
+    assert set(reach) == {"15", "35"} and all(1.8 < d["discharge"] <= 2.0 for d in reach.values())
+    assert main(["validate", str(fitted), str(small_campaign)]) == 0
+    err = capsys.readouterr().err
+    assert "2 test(s) reach C-rates beyond those of the fit tests" in err and "pulse_35C.csv (35 degC)" in err
+    # the file's record is used: a model fitted up to 5 C gets no warning on the same campaign
+    doc = json.loads(fitted.read_text())
+    doc["metadata"]["fit_c_rate_max"] = {k: {"charge": 5.0, "discharge": 5.0} for k in reach}
+    wide = tmp_path / "wide.json"
+    wide.write_text(json.dumps(doc))
+    assert main(["validate", str(wide), str(small_campaign)]) == 0
+    assert "beyond those of the fit tests" not in capsys.readouterr().err
+    # a malformed record is ignored: the campaign's own fit tests stand in
+    doc["metadata"]["fit_c_rate_max"] = {"15": {"charge": "lots", "discharge": -1}}
+    wide.write_text(json.dumps(doc))
+    assert main(["validate", str(wide), str(small_campaign)]) == 0
+    assert "2 test(s) reach C-rates beyond" in capsys.readouterr().err
+
+
 def test_fixed_knots_skips_the_knot_search(small_campaign, tmp_path, capsys):
     model = tmp_path / "f.json"
     assert main(["fit", str(small_campaign), "--order", "2", "--block-rows", "20", "--fixed-knots", "--linear-current",
