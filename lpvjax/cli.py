@@ -448,7 +448,8 @@ def cmd_plot(args) -> int:
     _warn_capacity(meta, campaign, args.model)
     temps = [t for t in campaign.temperatures if model.temperature_range[0] <= t <= model.temperature_range[1]]
     _say(f"drawing figures for {len(temps)} temperatures into {args.output}/ ...")
-    figures = {"time_constants": plots.time_constants(model), "rms": plots.rms_table_figure(validate_campaign(model, campaign))}
+    scores = validate_campaign(model, campaign, fit_reach=_fit_reach(meta))
+    figures = {"time_constants": plots.time_constants(model), "rms": plots.rms_table_figure(scores)}
     if len(np.asarray(model.temperatures_c)) > 1:
         figures.update({"r0_surface_charge": plots.r0_surface(model, 0), "r0_surface_discharge": plots.r0_surface(model, 1)})
     for temp in temps:
