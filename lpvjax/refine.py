@@ -190,31 +190,100 @@ def _cost_and_rms(free: RefineParams, prob: Problem) -> tuple[Array, Array]:
     return cost, rms
 
 
-@dataclasses.dataclass(frozen=True)
-class _Progress:
-    """The LM ``verbose`` hook: hands ``(step, cost)`` to ``report`` from inside the jitted solve.
-
-    Equal for the same ``report``, so the compiled solve is reused across calls with it.
-    """
-
-    report: Callable[[int, float], None]
-
-    def __call__(self, **kw) -> None:
-        jax.debug.callback(self._emit, kw["num_steps"][1], kw["loss_last_accepted_step"][1])
-
-    def _emit(self, step, cost) -> None:
-        self.report(int(step), float(cost))
-
-
 def _print_progress(step: int, cost: float) -> None:
     print(f"  refine step {step:4d}  cost {cost:.6g}", flush=True)
+
+
+#: The solve's ``options`` and ``tags`` (optimistix's): forward-mode Jacobians, no structure tags.
+_OPTIONS = {"jac": "fwd"}
+_TAGS: frozenset = frozenset()
 
 
 @eqx.filter_jit
 def _solve(solver, params0: RefineParams, prob: Problem, max_steps: int):
     return optx.least_squares(
-        problem_residuals, solver, params0, args=prob, options={"jac": "fwd"}, max_steps=max_steps, throw=False
+        problem_residuals, solver, params0, args=prob, options=_OPTIONS, max_steps=max_steps, throw=False
     )
+
+
+def _with_aux(y, prob):
+    return problem_residuals(y, prob), None
+
+
+def _finite(y) -> Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(y)]))
+
+
+@eqx.filter_jit
+def _lm_init(solver, y0: RefineParams, prob: Problem):
+    """The solver's first state, and whether it already terminates (as optimistix's loop starts)."""
+    f_struct, aux_struct = jax.eval_shape(lambda: _with_aux(y0, prob))
+    state = solver.init(_with_aux, y0, prob, _OPTIONS, f_struct, aux_struct, _TAGS)
+    stop, result = solver.terminate(_with_aux, y0, prob, _OPTIONS, state, _TAGS)
+    return state, stop, optx.RESULTS.where(_finite(y0), result, optx.RESULTS.nonfinite)
+
+
+#: LM steps per compiled call of :func:`_solve_reporting` (its progress arrives in bursts of these).
+REPORT_CHUNK = 8
+
+
+@eqx.filter_jit
+def _lm_chunk(solver, y: RefineParams, state, stop, result, n_done, max_steps, prob: Problem, chunk: int):
+    """Up to ``chunk`` LM steps of optimistix's loop from ``(y, state)``, and each one's ``(step, cost)``.
+
+    The loop body is optimistix's (``step``, then ``terminate`` on the state it leads to), run
+    while the solver has not stopped or failed and fewer than ``max_steps`` steps are done in
+    all (``n_done`` before this call).  Returns the new ``(y, state, stop, result, n_done)``
+    and a ``(chunk, 2)`` table of the step number and cost (the state a step started from;
+    rows past the last step taken are NaN).
+    """
+    dynamic, static = eqx.partition(state, eqx.is_array)
+    ok = optx.RESULTS.successful
+
+    def cond(carry):
+        _, _, stop_, result_, n_, k, _ = carry
+        return (k < chunk) & (n_ < max_steps) & jnp.invert(stop_) & (result_ == ok)
+
+    def body(carry):
+        y_, dyn, _, _, n_, k, table = carry
+        st = eqx.combine(dyn, static)
+        y_new, st_new, _ = solver.step(_with_aux, y_, prob, _OPTIONS, st, _TAGS)
+        stop_, result_ = solver.terminate(_with_aux, y_, prob, _OPTIONS, st_new, _TAGS)
+        result_ = optx.RESULTS.where(_finite(y_), result_, optx.RESULTS.nonfinite)
+        inner = st[0]
+        cost = 0.5 * sum(jnp.sum(r ** 2) for r in jax.tree.leaves(inner.f_info.residual))
+        table = table.at[k].set(jnp.stack([inner.num_steps.astype(cost.dtype), cost]))
+        return y_new, eqx.partition(st_new, eqx.is_array)[0], stop_, result_, n_ + 1, k + 1, table
+
+    table0 = jnp.full((chunk, 2), jnp.nan)
+    y, dynamic, stop, result, n_done, _, table = jax.lax.while_loop(
+        cond, body, (y, dynamic, stop, result, n_done, jnp.array(0), table0))
+    return y, eqx.combine(dynamic, static), stop, result, n_done, table
+
+
+def _solve_reporting(solver, params0: RefineParams, prob: Problem, max_steps: int,
+                     report: Callable[[int, float], None]) -> tuple[RefineParams, object, int]:
+    """The solve of :func:`_solve`, in compiled chunks of :data:`REPORT_CHUNK` steps so that
+    ``report(step, cost)`` hears every step (after its chunk).
+
+    The same iteration as optimistix's loop (``init``, then ``step`` and ``terminate`` until the
+    solver stops, fails or ``max_steps`` is spent).  No compiled program holds a host callback,
+    so JAX's persistent cache keeps them: a solve that reported from inside its loop could not
+    be cached and compiled again on every run.  Returns the final parameters, the optimistix
+    result and the number of steps.
+    """
+    state, stop, result = _lm_init(solver, params0, prob)
+    y, n = params0, jnp.array(0)
+    ok = optx.RESULTS.successful
+    while int(n) < max_steps and not bool(stop) and bool(result == ok):
+        y, state, stop, result, n, table = _lm_chunk(solver, y, state, stop, result, n, jnp.array(max_steps), prob,
+                                                    REPORT_CHUNK)
+        for step, cost in np.asarray(table):
+            if np.isfinite(step):
+                report(int(step), float(cost))
+    if bool(result == ok) and not bool(stop):
+        result = optx.RESULTS.nonlinear_max_steps_reached
+    return y, result, int(n)
 
 
 def refine(
@@ -272,21 +341,22 @@ def refine(
                                  smooth_temperature=opt.smooth_temperature,
                                  fit_initial_state=opt.fit_initial_state, fit_base=opt.fit_base)
     report = _print_progress if opt.progress is True else (opt.progress if callable(opt.progress) else None)
-    solver = NormalLevenbergMarquardt(prob, rtol=opt.rtol, atol=opt.atol, verbose=_Progress(report) if report else False,
-                                      ftol=opt.ftol, patience=opt.patience)
+    solver = NormalLevenbergMarquardt(prob, rtol=opt.rtol, atol=opt.atol, ftol=opt.ftol, patience=opt.patience)
     t0 = time.perf_counter()
     cost0, rms0 = (float(x) if x.ndim == 0 else np.asarray(x) for x in _cost_and_rms(params0, prob))
     try:
         with single_thread_lapack():
-            sol = _solve(solver, params0, prob, int(opt.max_steps))
-        p_best = sol.value
-        n_steps = int(sol.stats["num_steps"])
-        if sol.result == optx.RESULTS.successful:
+            if report is None:
+                sol = _solve(solver, params0, prob, int(opt.max_steps))
+                p_best, result, n_steps = sol.value, sol.result, int(sol.stats["num_steps"])
+            else:
+                p_best, result, n_steps = _solve_reporting(solver, params0, prob, int(opt.max_steps), report)
+        if result == optx.RESULTS.successful:
             status, message = Status.CONVERGED, "converged"
-        elif sol.result == optx.RESULTS.nonlinear_max_steps_reached:
+        elif result == optx.RESULTS.nonlinear_max_steps_reached:
             status, message = Status.MAX_STEPS, "max-steps"
         else:
-            status, message = Status.FAILED, f"failed: {sol.result}"
+            status, message = Status.FAILED, f"failed: {result}"
         cost1, rms1 = (float(x) if x.ndim == 0 else np.asarray(x) for x in _cost_and_rms(p_best, prob))
     except Exception as e:  # noqa: BLE001 - a failure inside the solve must not lose the starting model
         p_best, n_steps, cost1, rms1 = params0, 0, cost0, rms0

@@ -116,6 +116,48 @@ def test_unconverged_solve_keeps_best_and_says_so():
         refine(start, tests, OCV, max_step=2)  # a misspelt option is not silently ignored
 
 
+@pytest.mark.parametrize("max_steps", [3, 11, 60])  # inside one reporting chunk, across two, to convergence
+def test_a_reported_solve_takes_the_same_steps_and_reports_every_one(max_steps):
+    """refine(progress=...) steps in compiled chunks without a host callback (so that the persistent
+    cache keeps them); it must take the very steps of the silent solve (optimistix's loop)."""
+    import importlib
+
+    chunk = importlib.import_module("lpvjax.refine").REPORT_CHUNK
+    assert 3 < chunk < 11
+    truth = _truth()
+    tests = _tests(truth, [0.0, 30.0], n=1500)
+    start = _perturbed(truth)
+    silent = refine(start, tests, OCV, max_steps=max_steps, fit_initial_state=True)
+    seen = []
+    heard = refine(start, tests, OCV, max_steps=max_steps, fit_initial_state=True,
+                   progress=lambda step, cost: seen.append((step, cost)))
+    assert heard.status == silent.status and heard.n_steps == silent.n_steps
+    assert heard.cost_after == silent.cost_after
+    for a, b in zip(jax.tree.leaves(heard.model), jax.tree.leaves(silent.model)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert [k for k, _ in seen] == list(range(heard.n_steps))  # every step, in order, once
+    if max_steps == 60:
+        assert heard.status == "converged" and heard.n_steps > chunk  # the chunks went on after the first
+
+
+def test_the_reporting_solve_holds_no_host_callback():
+    """A compiled program with a host callback is never written to JAX's persistent cache."""
+    import importlib
+
+    r = importlib.import_module("lpvjax.refine")
+    truth = _truth()
+    tests = _tests(truth, [0.0], n=600)
+    params_all = r.to_params(truth, len(tests))
+    batch = make_batch(tests, OCV, None, False, truth)
+    params0, prob = r.make_problem(params_all, batch, OCV, smooth_soc=1e-3, smooth_temperature=1e-3,
+                                   fit_initial_state=False, fit_base=True)
+    solver = r.NormalLevenbergMarquardt(prob, rtol=1e-6, atol=1e-9)
+    state, stop, result = r._lm_init(solver, params0, prob)
+    text = r._lm_chunk.lower(solver, params0, state, stop, result, jnp.array(0), jnp.array(5), prob,
+                             r.REPORT_CHUNK).as_text()
+    assert "while" in text and "callback" not in text
+
+
 def test_status_is_a_string_enumeration():
     assert Status.CONVERGED == "converged" and f"{Status.NO_IMPROVEMENT}" == "no-improvement"
     assert str(Status.FAILED) == "failed" and Status("max-steps") is Status.MAX_STEPS
