@@ -301,20 +301,27 @@ def _warn_capacity(meta: dict, campaign, model_path) -> None:
             )
 
 
-def _fit_reach(meta: dict) -> dict | None:
+def _fit_reach(meta: dict, model_path) -> dict | None:
     """The model file's ``fit_c_rate_max`` (:func:`lpvjax.pipeline.c_rate_reach` of its fit tests), or
-    None when it has none or it is malformed (then the campaign's own fit tests stand in)."""
+    None when it has none or it is malformed (then the campaign's own fit tests stand in, and a
+    malformed record is a warning)."""
     reach = meta.get("fit_c_rate_max")
-    if not isinstance(reach, dict) or not reach:
+    if reach is None:
         return None
-    for temp, d in reach.items():
-        if not isinstance(temp, str) or not isinstance(d, dict):
-            return None
-        for k in ("charge", "discharge"):
-            v = d.get(k)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0.0 <= float(v) < math.inf):
-                return None
-    return reach
+
+    def rate(v) -> bool:
+        return not isinstance(v, bool) and isinstance(v, (int, float)) and 0.0 <= float(v) < math.inf
+
+    if (isinstance(reach, dict) and reach and all(isinstance(temp, str) and isinstance(d, dict)
+                                                  and all(rate(d.get(k)) for k in ("charge", "discharge"))
+                                                  for temp, d in reach.items())):
+        return reach
+    from .errors import DataWarning
+
+    warnings.warn(f"{model_path}: metadata 'fit_c_rate_max' is not a table of C-rates >= 0 per temperature "
+                  "({\"25\": {\"charge\": ..., \"discharge\": ...}}); the campaign's fit tests stand in for the "
+                  "C-rates the model was fitted on. Refit the model to record them.", DataWarning, stacklevel=2)
+    return None
 
 
 #: Why a score can be null in ``validate --json``.
@@ -416,7 +423,7 @@ def cmd_validate(args) -> int:
     campaign = load_campaign(args.campaign, allow_outside=args.allow_outside, progress=_say)
     _warn_capacity(meta, campaign, args.model)
     _say(f"simulating {sum(t.role in ('fit', 'validate') for t in campaign.tests)} fit/validate tests ...")
-    scores = validate_campaign(model, campaign, extrapolate=args.extrapolate, fit_reach=_fit_reach(meta))
+    scores = validate_campaign(model, campaign, extrapolate=args.extrapolate, fit_reach=_fit_reach(meta, args.model))
     if args.json:
         doc = json_safe({"tests": [s.as_dict() for s in scores]}, _SCORE_REASONS)
         print(json.dumps(doc, indent=1, allow_nan=False))
@@ -448,7 +455,7 @@ def cmd_plot(args) -> int:
     _warn_capacity(meta, campaign, args.model)
     temps = [t for t in campaign.temperatures if model.temperature_range[0] <= t <= model.temperature_range[1]]
     _say(f"drawing figures for {len(temps)} temperatures into {args.output}/ ...")
-    scores = validate_campaign(model, campaign, fit_reach=_fit_reach(meta))
+    scores = validate_campaign(model, campaign, fit_reach=_fit_reach(meta, args.model))
     figures = {"time_constants": plots.time_constants(model), "rms": plots.rms_table_figure(scores)}
     if len(np.asarray(model.temperatures_c)) > 1:
         figures.update({"r0_surface_charge": plots.r0_surface(model, 0), "r0_surface_discharge": plots.r0_surface(model, 1)})

@@ -273,10 +273,10 @@ def _solve_reporting(solver, params0: RefineParams, prob: Problem, max_steps: in
     result and the number of steps.
     """
     state, stop, result = _lm_init(solver, params0, prob)
-    y, n = params0, jnp.array(0)
+    y, n = params0, np.asarray(0)
     ok = optx.RESULTS.successful
     while int(n) < max_steps and not bool(stop) and bool(result == ok):
-        y, state, stop, result, n, table = _lm_chunk(solver, y, state, stop, result, n, jnp.array(max_steps), prob,
+        y, state, stop, result, n, table = _lm_chunk(solver, y, state, stop, result, n, np.asarray(max_steps), prob,
                                                     REPORT_CHUNK)
         for step, cost in np.asarray(table):
             if np.isfinite(step):

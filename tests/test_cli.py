@@ -59,7 +59,9 @@ def test_validate_names_tests_beyond_the_fitted_c_rates_from_the_model_file(smal
     doc["metadata"]["fit_c_rate_max"] = {"15": {"charge": "lots", "discharge": -1}}
     wide.write_text(json.dumps(doc))
     assert main(["validate", str(wide), str(small_campaign)]) == 0
-    assert "2 test(s) reach C-rates beyond" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "2 test(s) reach C-rates beyond" in err
+    assert "metadata 'fit_c_rate_max' is not a table of C-rates" in err and "lots" not in err  # said, not echoed
 
 
 def test_fixed_knots_skips_the_knot_search(small_campaign, tmp_path, capsys):
