@@ -199,13 +199,6 @@ _OPTIONS = {"jac": "fwd"}
 _TAGS: frozenset = frozenset()
 
 
-@eqx.filter_jit
-def _solve(solver, params0: RefineParams, prob: Problem, max_steps: int):
-    return optx.least_squares(
-        problem_residuals, solver, params0, args=prob, options=_OPTIONS, max_steps=max_steps, throw=False
-    )
-
-
 def _with_aux(y, prob):
     return problem_residuals(y, prob), None
 
@@ -223,19 +216,21 @@ def _lm_init(solver, y0: RefineParams, prob: Problem):
     return state, stop, optx.RESULTS.where(_finite(y0), result, optx.RESULTS.nonfinite)
 
 
-#: LM steps per compiled call of :func:`_solve_reporting` (its progress arrives in bursts of these).
+#: LM steps per compiled call of :func:`_solve` when it reports (its progress arrives in bursts of these).
 REPORT_CHUNK = 8
 
 
 @eqx.filter_jit
-def _lm_chunk(solver, y: RefineParams, state, stop, result, n_done, max_steps, prob: Problem, chunk: int):
-    """Up to ``chunk`` LM steps of optimistix's loop from ``(y, state)``, and each one's ``(step, cost)``.
+def _lm_chunk(solver, y: RefineParams, state, stop, result, n_done, max_steps, prob: Problem, chunk):
+    """Up to ``chunk`` LM steps of optimistix's loop from ``(y, state)``, and ``(step, cost)`` of the first
+    :data:`REPORT_CHUNK` of them.
 
     The loop body is optimistix's (``step``, then ``terminate`` on the state it leads to), run
     while the solver has not stopped or failed and fewer than ``max_steps`` steps are done in
-    all (``n_done`` before this call).  Returns the new ``(y, state, stop, result, n_done)``
-    and a ``(chunk, 2)`` table of the step number and cost (the state a step started from;
-    rows past the last step taken are NaN).
+    all (``n_done`` before this call).  ``chunk`` and ``max_steps`` are traced, so one compiled
+    program serves every budget.  Returns the new ``(y, state, stop, result, n_done)`` and a
+    ``(REPORT_CHUNK, 2)`` table of the step number and cost (the state a step started from;
+    rows past the last step reported are NaN).
     """
     dynamic, static = eqx.partition(state, eqx.is_array)
     ok = optx.RESULTS.successful
@@ -252,33 +247,35 @@ def _lm_chunk(solver, y: RefineParams, state, stop, result, n_done, max_steps, p
         result_ = optx.RESULTS.where(_finite(y_), result_, optx.RESULTS.nonfinite)
         inner = st[0]
         cost = 0.5 * sum(jnp.sum(r ** 2) for r in jax.tree.leaves(inner.f_info.residual))
-        table = table.at[k].set(jnp.stack([inner.num_steps.astype(cost.dtype), cost]))
+        table = table.at[k].set(jnp.stack([inner.num_steps.astype(cost.dtype), cost]), mode="drop")
         return y_new, eqx.partition(st_new, eqx.is_array)[0], stop_, result_, n_ + 1, k + 1, table
 
-    table0 = jnp.full((chunk, 2), jnp.nan)
+    table0 = jnp.full((REPORT_CHUNK, 2), jnp.nan)
     y, dynamic, stop, result, n_done, _, table = jax.lax.while_loop(
         cond, body, (y, dynamic, stop, result, n_done, jnp.array(0), table0))
     return y, eqx.combine(dynamic, static), stop, result, n_done, table
 
 
-def _solve_reporting(solver, params0: RefineParams, prob: Problem, max_steps: int,
-                     report: Callable[[int, float], None]) -> tuple[RefineParams, object, int]:
-    """The solve of :func:`_solve`, in compiled chunks of :data:`REPORT_CHUNK` steps so that
-    ``report(step, cost)`` hears every step (after its chunk).
+def _solve(solver, params0: RefineParams, prob: Problem, max_steps: int,
+           report: Callable[[int, float], None] | None = None) -> tuple[RefineParams, object, int]:
+    """The Levenberg-Marquardt solve: optimistix's loop (``init``, then ``step`` and ``terminate``
+    until the solver stops, fails or ``max_steps`` is spent), as :func:`optimistix.least_squares`
+    runs it.
 
-    The same iteration as optimistix's loop (``init``, then ``step`` and ``terminate`` until the
-    solver stops, fails or ``max_steps`` is spent).  No compiled program holds a host callback,
-    so JAX's persistent cache keeps them: a solve that reported from inside its loop could not
-    be cached and compiled again on every run.  Returns the final parameters, the optimistix
-    result and the number of steps.
+    Silent, it is one compiled loop; with ``report``, compiled chunks of :data:`REPORT_CHUNK`
+    steps, after each of which ``report(step, cost)`` hears its steps.  No compiled program holds
+    a host callback, so JAX's persistent cache keeps them (a solve that reported from inside its
+    loop could not be cached and compiled again on every run).  Returns the final parameters,
+    the optimistix result and the number of steps.
     """
     state, stop, result = _lm_init(solver, params0, prob)
     y, n = params0, np.asarray(0)
     ok = optx.RESULTS.successful
     while int(n) < max_steps and not bool(stop) and bool(result == ok):
+        chunk = REPORT_CHUNK if report is not None else max_steps
         y, state, stop, result, n, table = _lm_chunk(solver, y, state, stop, result, n, np.asarray(max_steps), prob,
-                                                    REPORT_CHUNK)
-        for step, cost in np.asarray(table):
+                                                    np.asarray(chunk))
+        for step, cost in (np.asarray(table) if report is not None else ()):
             if np.isfinite(step):
                 report(int(step), float(cost))
     if bool(result == ok) and not bool(stop):
@@ -346,11 +343,7 @@ def refine(
     cost0, rms0 = (float(x) if x.ndim == 0 else np.asarray(x) for x in _cost_and_rms(params0, prob))
     try:
         with single_thread_lapack():
-            if report is None:
-                sol = _solve(solver, params0, prob, int(opt.max_steps))
-                p_best, result, n_steps = sol.value, sol.result, int(sol.stats["num_steps"])
-            else:
-                p_best, result, n_steps = _solve_reporting(solver, params0, prob, int(opt.max_steps), report)
+            p_best, result, n_steps = _solve(solver, params0, prob, int(opt.max_steps), report)
         if result == optx.RESULTS.successful:
             status, message = Status.CONVERGED, "converged"
         elif result == optx.RESULTS.nonlinear_max_steps_reached:

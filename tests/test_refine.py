@@ -140,6 +140,31 @@ def test_a_reported_solve_takes_the_same_steps_and_reports_every_one(max_steps):
         assert heard.status == "converged" and heard.n_steps > chunk  # the chunks went on after the first
 
 
+@pytest.mark.parametrize("max_steps", [3, 40])
+def test_the_solve_takes_optimistix_least_squares_own_steps(max_steps):
+    """refine's solve steps optimistix's loop itself (so that it can report without a host callback):
+    the oracle is optimistix.least_squares with the same solver."""
+    import importlib
+
+    import optimistix as optx
+
+    r = importlib.import_module("lpvjax.refine")
+    truth = _truth()
+    tests = _tests(truth, [0.0, 30.0], n=1500)
+    start = _perturbed(truth)
+    batch = make_batch(tests, OCV, None, False, start)
+    params0, prob = r.make_problem(r.to_params(start, len(tests)), batch, OCV, smooth_soc=1e-3,
+                                   smooth_temperature=1e-3, fit_initial_state=True, fit_base=True)
+    solver = r.NormalLevenbergMarquardt(prob, rtol=1e-4, atol=1e-6, ftol=1e-6, patience=3)
+    sol = optx.least_squares(r.problem_residuals, solver, params0, args=prob, options={"jac": "fwd"},
+                             max_steps=max_steps, throw=False)
+    for report in (None, lambda step, cost: None):
+        y, result, n = r._solve(solver, params0, prob, max_steps, report)
+        assert n == int(sol.stats["num_steps"]) and result == sol.result
+        for a, b in zip(jax.tree.leaves(y), jax.tree.leaves(sol.value)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_the_reporting_solve_holds_no_host_callback():
     """A compiled program with a host callback is never written to JAX's persistent cache."""
     import importlib
