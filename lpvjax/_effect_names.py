@@ -28,6 +28,9 @@ SELF_HEATING: Final = "self_heating"
 #: Drift of the coulomb-counted SoC (a current-sensor offset, a capacity error).
 SOC_DRIFT: Final = "soc_drift"
 
+#: Solid-phase diffusion: the OCV the terminals see is that of the particles' surface SoC.
+SOLID_DIFFUSION: Final = "solid_diffusion"
+
 #: Every effect name, in the library's order.
 EFFECT_NAMES: Final[tuple[str, ...]] = (
     HYSTERESIS,
@@ -37,4 +40,10 @@ EFFECT_NAMES: Final[tuple[str, ...]] = (
     SOC_DEPENDENT_TIME_CONSTANTS,
     SELF_HEATING,
     SOC_DRIFT,
+    SOLID_DIFFUSION,
 )
+
+#: The effects ``lpvjax fit --refine`` adds after the refinement where the discrepancy workflow finds
+#: them significant on the fit tests (``--effects`` changes the list): solid diffusion, which every
+#: electrochemical cell has and the RC branches of the LPV model can follow only in part.
+FIT_EFFECTS: Final[tuple[str, ...]] = (SOLID_DIFFUSION,)

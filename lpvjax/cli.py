@@ -20,6 +20,7 @@ import sys
 import time
 import traceback
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,8 @@ from .errors import EXIT_BAD_INPUT as EXIT_BAD_INPUT
 from .errors import EXIT_FAILED as EXIT_FAILED
 from .errors import EXIT_INTERRUPTED as EXIT_INTERRUPTED
 from .errors import EXIT_OK as EXIT_OK
+from ._effect_names import FIT_EFFECTS
+from ._io import clip
 from .errors import DataError, FitError, LpvjaxError, exit_code
 
 
@@ -242,11 +245,15 @@ def cmd_fit(args) -> int:
         save_model(fit.model, out, metadata("subspace", "not finished: refinement was running or interrupted"))
         _say(f"wrote the subspace model to {out}; it is replaced by the refined one when refinement ends")
         try:
-            model, kind, status, message = _refine_step(fit.model, campaign, args.max_steps)
+            model, kind, status, message = _refine_step(fit.model, campaign, args.max_steps, args.effects)
         except KeyboardInterrupt:
             save_model(fit.model, out, metadata("subspace", "interrupted"))
             raise Interrupted(f"interrupted during refinement; {out} holds the unrefined subspace model") from None
-    save_model(model, out, metadata(kind, message))
+    meta = metadata(kind, message)
+    added = [n for n in getattr(model, "effect_names", ()) if n not in getattr(fit.model, "effect_names", ())]
+    if added:
+        meta["effects_added"] = added
+    save_model(model, out, meta)
     _say(f"identified {len(fit.isothermal)} temperatures in {time.perf_counter() - t0:.1f} s; wrote {out}")
     if status is not None and not status.improved:
         _say(f"lpvjax fit: refinement {message}; {out} holds the unrefined subspace model")
@@ -254,8 +261,9 @@ def cmd_fit(args) -> int:
     return EXIT_OK
 
 
-def _refine_step(model, campaign, max_steps: int):
-    """Joint refinement on the campaign's fit tests; prints RMS before/after per test.
+def _refine_step(model, campaign, max_steps: int, effects: Sequence[str] = ()):
+    """Joint refinement on the campaign's fit tests; prints RMS before/after per test.  Then each of
+    ``effects`` that is significant on the fit tests is added and refitted (:func:`_add_effects`).
 
     Returns ``(model, kind, status, message)`` (a :class:`~lpvjax.refine.Status` and its text); on
     a failed solve the model is the starting one (``refine`` never loses it) and ``kind`` stays
@@ -265,8 +273,9 @@ def _refine_step(model, campaign, max_steps: int):
     from .refine import refine
 
     tests = campaign.select(role="fit")
+    ocv = campaign_ocv(campaign)
     _say(f"refining jointly on {len(tests)} fit tests (Levenberg-Marquardt, up to {max_steps} steps) ...")
-    res = refine(model, tests, campaign_ocv(campaign), max_steps=max_steps, progress=_progress_line)
+    res = refine(model, tests, ocv, max_steps=max_steps, progress=_progress_line)
     _say("")
     _print_table(
         [[s.rsplit("/", 1)[-1], f"{b:.3f}", f"{a:.3f}"] for s, b, a in zip(res.sources, res.rms_before_mv, res.rms_after_mv)],
@@ -276,7 +285,29 @@ def _refine_step(model, campaign, max_steps: int):
          f"{res.seconds:.1f} s")
     if not res.status.improved:
         return model, "subspace", res.status, res.message
-    return res.model, "refined", res.status, res.message
+    return _add_effects(res.model, tests, ocv, effects), "refined", res.status, res.message
+
+
+def _add_effects(model, tests, ocv, effects: Sequence[str]):
+    """``model`` with each of ``effects`` that the discrepancy workflow finds significant on the fit
+    ``tests`` (:func:`lpvjax.diagnose.find_effects`, judged on those tests: the held-out tests stay
+    held out), each refitted jointly with the model; prints what was added and why not."""
+    if not effects:
+        return model
+    from .diagnose import find_effects
+
+    _say(f"trying {', '.join(effects)} on the fit tests (kept only where significant) ...")
+    wf = find_effects(model, tests, ocv, max_rounds=len(effects), candidates=list(effects))
+    for r in wf.repairs:
+        _say(r.format())
+    for d in wf.diagnoses:
+        for c in d.candidates:
+            if c.name in effects and not c.significant and c.name not in [r.effect for r in wf.repairs]:
+                why = c.implausible or c.skipped or (
+                    f"fit RMS {c.fit_rms_before_mv:.3f} -> {c.fit_rms_after_mv:.3f} mV (linearised), refit score "
+                    f"{c.refit_score:+.3f}: below the significance criteria")
+                _say(f"not added {c.name}: {why}")
+    return wf.model
 
 
 def _progress_line(step: int, cost: float) -> None:
@@ -685,6 +716,21 @@ def _names(text: str) -> list[str]:
     return [x.strip() for x in text.split(",") if x.strip()]
 
 
+def _effect_names(text: str) -> list[str]:
+    """``--effects``: library effect names (comma separated), or ``none``."""
+    from .effects import EFFECTS
+
+    names = _names(text)
+    if names == ["none"]:
+        return []
+    bad = [n for n in names if n not in EFFECTS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(
+            f"unknown effect {clip(repr(bad[0]) if bad else repr(text), 60)}; give 'none' or names from "
+            f"{', '.join(EFFECTS)}")
+    return names
+
+
 # --------------------------------------------------------------------------
 # demo
 
@@ -899,8 +945,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep the knots every 10 %% SoC: skip the search for added knots (lpvjax.knot_search), "
                         "which adds a midpoint knot only where it lowers the fit error by more than its gains "
                         "cost in Akaike's criterion (--soc-knots also skips it)")
-    f.add_argument("--refine", action="store_true", help="refine all temperatures jointly after identification")
+    f.add_argument("--refine", action="store_true", help="refine all temperatures jointly after identification, then add the --effects that "
+                        "are significant on the fit tests")
     f.add_argument("--max-steps", type=_at_least(1), default=100, help="Levenberg-Marquardt step budget for --refine")
+    f.add_argument("--effects", type=_effect_names, default=",".join(FIT_EFFECTS), metavar="A,B|none",
+                   help="with --refine: library effects added after the refinement where they are significant on "
+                        "the fit tests (the discrepancy workflow's criteria); default %(default)s, 'none' for the "
+                        "plain LPV model")
     f.add_argument("-o", "--output", metavar="MODEL_JSON", required=True,
                    help="model file to write (JSON); with --refine it holds the subspace model while refinement runs")
     _allow_outside(f)
@@ -984,7 +1035,8 @@ def build_parser() -> argparse.ArgumentParser:
         "residual lives (temperature, SoC band, direction and C-rate, rest/load, time\n"
         "since the last direction change, frequency band) and score every candidate\n"
         "effect (hysteresis, ocv_temperature, current_dependent_resistance,\n"
-        "missing_slow_branch, soc_dependent_time_constants, self_heating, soc_drift) on\n"
+        "missing_slow_branch, soc_dependent_time_constants, self_heating, soc_drift,\n"
+        "solid_diffusion) on\n"
         "the fit tests, judged on the held-out validate tests. It names the best\n"
         "significant one, or 'none'. With --repair it adds the effect, refits jointly and\n"
         "repeats until nothing significant is left.\n\n"

@@ -17,7 +17,9 @@ linearised joint refit (variable projection, :mod:`lpvjax._scoring`), against
 the model refitted the same way without it (its resistances' own linearised
 step), so that the score is the effect's gain and not the refit's; the
 best few with a positive score and a positive information criterion are then
-*confirmed* by a full joint refit (:func:`repair`).  An effect is named only
+*confirmed* by a full joint refit (:func:`repair`), and so is every effect whose gain the
+linearised score cannot see (``Effect.confirm_always``: solid diffusion, whose linear part
+the model's own branches absorbed).  An effect is named only
 if, after its refit, all hold:
 
 1. an information criterion on the fit tests:
@@ -45,6 +47,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ._effect_names import FIT_EFFECTS as FIT_EFFECTS
 from ._scoring import Candidate as Candidate
 from ._scoring import _Linearisation, _rms_mv, _sse
 from ._scoring import effective_samples as effective_samples
@@ -64,6 +67,7 @@ __all__ = [
     "Candidate",
     "DiagnoseError",
     "Diagnosis",
+    "FIT_EFFECTS",
     "Repair",
     "Workflow",
     "diagnose",
@@ -202,8 +206,9 @@ def diagnose(
             (at most ``confirm`` of them) are confirmed by a full joint refit (:func:`repair`,
             ``refit_steps`` LM steps); of those significant after it (module docstring), the
             one with the lowest held-out RMS is named.  Effects that mimic each other in the
-            linearised score are told apart here.  ``confirm=0`` names by the linearised
-            criteria alone (fast, less reliable).
+            linearised score are told apart here.  An effect with ``confirm_always``
+            (:class:`~lpvjax.effects.SolidDiffusion`) is confirmed whatever its score.
+            ``confirm=0`` names by the linearised criteria alone (fast, less reliable).
         refit_options: the settings of those confirming refits (default
             :data:`REPAIR_OPTIONS`); ``refit_steps`` (default 60) overrides its ``max_steps``.
     """
@@ -234,6 +239,10 @@ def diagnose(
                          fit_sources=tuple(t.source for t in fit), held_sources=tuple(t.source for t in held))
     promising = [c for c in scored if c.score > 0 and c.bic_gain > bic_margin]
     contenders = [c for c in promising if c.score >= confirm_ratio * promising[0].score][:confirm]
+    # effects whose gain the linearised score cannot see (Effect.confirm_always) are refitted anyway
+    named = {c.name for c in contenders}
+    contenders += [c for c in scored if c.skipped is None and c.name not in named
+                   and effect_class(c.name).confirm_always]
     n_eff, sse0 = effective_samples(base_fit), _sse(base_fit)
     repairs = []
     scored = [dataclasses.replace(c, significant=False) for c in scored]

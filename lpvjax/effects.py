@@ -28,7 +28,8 @@ temperature knot of the model, interpolated like the model's own.
 
 The library (:data:`EFFECTS`): ``hysteresis``, ``ocv_temperature``,
 ``current_dependent_resistance``, ``missing_slow_branch``,
-``soc_dependent_time_constants``, ``self_heating``, ``soc_drift`` (the
+``soc_dependent_time_constants``, ``self_heating``, ``soc_drift``,
+``solid_diffusion`` (the
 names are defined once, in :mod:`lpvjax._effect_names`, and shared with the
 hidden effects of :mod:`lpvjax.synthetic`).
 """
@@ -53,6 +54,7 @@ from ._effect_names import (
     SELF_HEATING,
     SOC_DEPENDENT_TIME_CONSTANTS,
     SOC_DRIFT,
+    SOLID_DIFFUSION,
 )
 from ._recurrence import linear_scan
 from ._sensitivity import isothermal_response
@@ -150,6 +152,10 @@ class Effect(eqx.Module):
     #: Parameters that may also be given as one scalar for every temperature knot (a model file
     #: written before they became per-temperature, or a value shared on purpose).
     scalar_allowed: ClassVar[tuple[str, ...]] = ()
+    #: Whether :func:`lpvjax.diagnose.diagnose` confirms this effect by a full joint refit whatever
+    #: its linearised score: for an effect whose gain shows only once the base model's time
+    #: constants move (the linearised score holds them fixed).
+    confirm_always: ClassVar[bool] = False
 
     @abc.abstractmethod
     def log_tau_shift(self, sig: Signals) -> Array | None:
@@ -536,10 +542,78 @@ class SocDrift(Effect):
         return None  # acts through apply only
 
 
+#: Largest steady-state lag of the surface SoC behind the bulk at 1C (fraction of capacity) that
+#: :class:`SolidDiffusion` may fit and still be named.
+MAX_SURFACE_LAG_PER_C = 0.5
+
+
+class SolidDiffusion(Effect):
+    """OCV at the particles' surface SoC (solid-phase diffusion): ``y += OCV(z - dz) - OCV(z)``.
+
+    Under current the surface of the active material runs ahead of its bulk (emptier on
+    discharge, fuller on charge), and the equilibrium potential at the terminals is the
+    surface's.  The lag ``dz`` (fraction of capacity) is one diffusion state per test, from
+    rest: ``dz[k+1] = a_k dz[k] + (1 - a_k) g tau eta_k i_k / (3600 Q)``, ``a_k = exp(-dt_k /
+    tau)``, so that in steady current the surface lags by the charge of ``g tau`` seconds.
+    ``tau`` (s) per temperature knot (diffusion slows when cold), ``g`` shared (a geometry
+    ratio).  Linearised, it is one more RC branch whose resistance follows the OCV slope
+    ``dOCV/dz``; the model's own branches, scheduled on SoC through knots, cannot follow the
+    slope where it changes faster than the knot spacing (the ends of an LFP plateau) nor its
+    non-linearity in the lag at high current.
+    """
+
+    log_tau_s: Float[Array, " n_T"]
+    log_gain: Array
+    name: ClassVar[str] = SOLID_DIFFUSION
+    stage: ClassVar[int] = 2
+    summary: ClassVar[str] = "OCV at the particle-surface SoC (solid-phase diffusion)"
+    scalar_allowed: ClassVar[tuple[str, ...]] = ("log_tau_s",)
+    #: Its linear part is an RC branch like the model's own, which absorbed it in the fit: the
+    #: gain appears only when those branches' time constants are refitted with it.
+    confirm_always: ClassVar[bool] = True
+
+    def surface_lag(self, sig: Signals) -> Array:
+        """Bulk minus surface SoC (fraction of capacity) at each sample, (N,)."""
+        tau = jnp.exp(sig.at_temperature(self.log_tau_s) if self.log_tau_s.ndim else self.log_tau_s)
+        lam = jnp.exp(-sig.dt / tau)
+        eta = jnp.where(sig.current < 0.0, sig.coulombic_efficiency, 1.0)
+        rate = eta * sig.current / (3600.0 * sig.capacity_ah)  # SoC per second
+        return linear_scan(lam, (1.0 - lam) * jnp.exp(self.log_gain) * tau * rate, jnp.zeros(()))
+
+    def apply(self, y, sig, theta, ocv):
+        temp = jnp.full_like(sig.z, sig.temperature_c)
+        dz = self.surface_lag(sig)
+        return y + ocv(sig.z - dz, temp, extrapolate=True) - ocv(sig.z, temp, extrapolate=True)
+
+    def lag_per_c(self) -> np.ndarray:
+        """The steady-state surface lag at 1C, ``g tau / 3600`` (fraction of capacity), per temperature knot."""
+        return np.exp(np.asarray(self.log_gain)) * np.exp(np.atleast_1d(np.asarray(self.log_tau_s))) / 3600.0
+
+    def physical(self):
+        return {"tau_s": _list(jnp.exp(self.log_tau_s)), "gain": float(jnp.exp(self.log_gain)),
+                "lag_at_1c": _list(self.lag_per_c())}
+
+    def implausible(self):
+        lag = self.lag_per_c()
+        if float(lag.max()) > MAX_SURFACE_LAG_PER_C:
+            return (f"a surface-SoC lag of {lag.max():.2f} of capacity at 1C (beyond {MAX_SURFACE_LAG_PER_C:g} at "
+                    f"temperature knot {int(lag.argmax())}): no cell's particles lag that far; the diffusion state "
+                    "absorbs model error (an OCV-table error, a missing slow branch)")
+        return None
+
+    @classmethod
+    def starts(cls, model):
+        return tuple(cls(_per_temperature(model, np.log(t)), jnp.asarray(0.0)) for t in (100.0, 1000.0))
+
+    def log_tau_shift(self, sig):
+        return None  # acts through apply only
+
+
 #: The library of candidate effects, by name.
 EFFECTS: dict[str, type[Effect]] = {
     cls.name: cls
-    for cls in (Hysteresis, EntropicOCV, ButlerVolmer, SlowBranch, SocTimeConstants, SelfHeating, SocDrift)
+    for cls in (Hysteresis, EntropicOCV, ButlerVolmer, SlowBranch, SocTimeConstants, SelfHeating, SocDrift,
+                SolidDiffusion)
 }
 
 

@@ -77,7 +77,22 @@ def test_fit_refine(small_campaign, tmp_path, capsys):
                  "-o", str(model)]) == 0
     cap = capsys.readouterr()
     assert "refinement: converged" in cap.err and "RMS after/mV" in cap.out
-    assert json.loads(model.read_text())["metadata"]["kind"] == "refined"
+    # the equivalent-circuit campaign has no solid diffusion: tried, refitted, and not added
+    assert "trying solid_diffusion on the fit tests" in cap.err and "not added solid_diffusion" in cap.err
+    meta = json.loads(model.read_text())["metadata"]
+    assert meta["kind"] == "refined" and "effects_added" not in meta
+
+
+def test_fit_effects_option_names_library_effects_or_none(small_campaign, tmp_path, capsys):
+    out = tmp_path / "n.json"
+    assert main(["fit", str(small_campaign), "--order", "2", "--block-rows", "20", "--refine", "--max-steps", "3",
+                 "--effects", "none", "-o", str(out)]) == 0
+    assert "trying" not in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["fit", str(small_campaign), "--refine", "--effects", "solid_difusion", "-o", str(out)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "unknown effect 'solid_difusion'" in err and "solid_diffusion" in err
 
 
 def test_bad_input_exit_code_2(small_campaign, tmp_path, capsys):

@@ -44,6 +44,7 @@ CASES = {
     "soc_dependent_time_constants": (S.Effects.only("soc_dependent_time_constants"), 0.3, 2e-3),
     "soc_drift": (S.Effects.only("soc_drift"), 0.5, 0.05),
     "self_heating": (S.Effects.only("self_heating"), 2.0, 0.4),  # quasi-static reading (documented)
+    "solid_diffusion": (S.Effects.only("solid_diffusion"), 1.0, 1e-3),
 }
 
 
@@ -184,3 +185,41 @@ def test_an_entropic_node_that_no_test_reaches_follows_its_neighbours():
     np.testing.assert_allclose(got[reached], want[reached], atol=0.02)  # mV/K
     for k in silent:  # zero second difference: linear extrapolation of the nodes above
         assert abs(got[k] - 2.0 * got[k + 1] + got[k + 2]) < 1e-3, (k, got)
+
+
+def test_a_surface_lag_beyond_half_the_capacity_at_1c_is_implausible():
+    from lpvjax.effects import MAX_SURFACE_LAG_PER_C, SolidDiffusion
+
+    base = S.true_model(PARAMS, TEMPS)
+    ok = SolidDiffusion(jnp.log(jnp.array([100.0, 300.0])), jnp.log(jnp.asarray(3.0)))  # lags 0.083, 0.25 at 1C
+    assert ok.implausible() is None
+    np.testing.assert_allclose(ok.lag_per_c(), [300.0 / 3600.0, 900.0 / 3600.0])
+    far = SolidDiffusion(jnp.log(jnp.array([100.0, 3600.0 * MAX_SURFACE_LAG_PER_C])), jnp.log(jnp.asarray(1.5)))
+    why = far.implausible()
+    assert why is not None and "temperature knot 1" in why and "0.75 of capacity at 1C" in why
+    assert SolidDiffusion.starts(base)[0].log_tau_s.shape == (len(TEMPS),)
+
+
+def test_a_surface_soc_beyond_the_ocv_table_extends_its_end_segment_as_lpvjax_does():
+    """3C from 8 % SoC: the bulk ends at 3 %, the surface leaves the table; the truth and lpvjax's
+    counterpart (``extrapolate=True``) both read the extended end segment."""
+    t = np.arange(0.0, 60.0)
+    i = np.full(t.size, 3.0 * PARAMS.capacity_ah)
+    effects = S.Effects.only("solid_diffusion")
+    v, info = S.simulate_cell(PARAMS, t, i, temperature_c=5.0, initial_soc=0.08, effects=effects)
+    test = make_test(t, i, v, temperature_c=5.0, initial_soc=0.08, capacity_ah=PARAMS.capacity_ah,
+                     coulombic_efficiency=PARAMS.coulombic_efficiency)
+    ext = S.true_model(PARAMS, TEMPS, effects=effects)
+    lag = np.asarray(ext.effects[0].surface_lag(_signals(ext, test)))[: t.size]
+    assert np.min(info.soc - lag) < 0.0  # the surface has left the table
+    # below the first knot (0.1) the truth model's gains are not the cell's: compare what the effect adds
+    v_plain, _ = S.simulate_cell(PARAMS, t, i, temperature_c=5.0, initial_soc=0.08)
+    added = [lpvjax.simulate(m, test, PARAMS.ocv, extrapolate=True).voltage_v for m in (ext, ext.base)]
+    assert _rms_mv(v, v_plain) > 20.0
+    assert _rms_mv(np.asarray(added[0]) - np.asarray(added[1]), v - v_plain) < 1e-3
+
+
+def _signals(model, test):
+    from lpvjax._response import make_batch, signals
+
+    return jax.tree.map(lambda x: x[0], signals(make_batch([test], PARAMS.ocv, None, True, model)))

@@ -330,11 +330,12 @@ def _reference(params, t, i, t_amb, z0, eff, h0):
     q, eta = params.capacity_ah, params.coulombic_efficiency
     knots = params.soc_knots
     tab_z, tab_t, tab_v = (np.asarray(x) for x in (params.ocv.soc, params.ocv.temperature_c, params.ocv.ocv_v))
-    hy, en, bv, sb, st, sh = (eff.hysteresis, eff.ocv_temperature, eff.current_dependent_resistance, eff.missing_slow_branch,
-                              eff.soc_dependent_time_constants, eff.self_heating)
+    hy, en, bv, sb, st, sh, sd = (eff.hysteresis, eff.ocv_temperature, eff.current_dependent_resistance,
+                                  eff.missing_slow_branch, eff.soc_dependent_time_constants, eff.self_heating,
+                                  eff.solid_diffusion)
     nb = params.n_branches
     v = np.zeros(nb + 1)
-    z, temp, h, s = z0, t_amb, h0, np.sign(h0)
+    z, temp, h, s, lag = z0, t_amb, h0, np.sign(h0), 0.0  # lag: bulk minus surface SoC
     out_v, out_t = np.zeros(t.size), np.zeros(t.size)
     for k in range(t.size):
         ik = i[k]
@@ -350,7 +351,8 @@ def _reference(params, t, i, t_amb, z0, eff, h0):
         b = RG * (temp + K0) / (bv.alpha * F)
         ohm = (1 - bv.fraction) * r0 * ik + b * math.asinh(bv.fraction * r0 * ik / b)
         w = (temp - tab_t[0]) / (tab_t[1] - tab_t[0])
-        ocv = (1 - w) * np.interp(z, tab_z, tab_v[0]) + w * np.interp(z, tab_z, tab_v[1])
+        zs = z - lag  # the surface SoC (inside the table in this test)
+        ocv = (1 - w) * np.interp(zs, tab_z, tab_v[0]) + w * np.interp(zs, tab_z, tab_v[1])
         ocv += np.interp(z, en.soc_knots, en.dudt_v_per_k) * (temp - en.t_ref_c)
         out_v[k] = ocv + hy.m_v * h + hy.m0_v * s - ohm - v.sum()
         out_t[k] = temp
@@ -364,6 +366,9 @@ def _reference(params, t, i, t_amb, z0, eff, h0):
             a = math.exp(-abs(e * ik * hy.gamma * dt / (3600 * q)))
             h = a * h - (1 - a) * np.sign(ik)
             z -= e * ik * dt / (3600 * q)
+            tau_d = sd.tau_s * arr(sd.tau_ea_j_per_mol, temp)
+            ld = math.exp(-dt / tau_d)
+            lag = ld * lag + (1 - ld) * sd.gain * tau_d * e * ik / (3600 * q)
             at = math.exp(-dt * sh.h_a_w_per_k / sh.heat_capacity_j_per_k)
             temp = t_amb + (temp - t_amb) * at + heat / sh.h_a_w_per_k * (1 - at)
     return out_v, out_t

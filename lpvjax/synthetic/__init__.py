@@ -42,13 +42,15 @@ Hidden effects (:class:`Effects`, each off unless given)
 ``R0`` replaced by ``b asinh``), :class:`SlowBranch` (a third RC branch,
 ``tau ~ 2000 s``), :class:`SocTimeConstants` (``tau_j(z)``),
 :class:`SelfHeating` (lumped thermal model feeding the cell temperature back
-into every Arrhenius term and the entropic term) and :class:`SensorOffset`
-(the recorded current is the true current plus a bias).  Defaults are sized
+into every Arrhenius term and the entropic term), :class:`SensorOffset`
+(the recorded current is the true current plus a bias) and :class:`SolidDiffusion`
+(the OCV at the particles' surface SoC, which lags the bulk under current).  Defaults are sized
 for a 2.3 Ah LFP cell; see each class.  Each is switched on under the name of
 the :mod:`lpvjax.effects` extension that models it (one vocabulary,
 :mod:`lpvjax._effect_names`): ``hysteresis``, ``ocv_temperature``,
 ``current_dependent_resistance``, ``missing_slow_branch``,
-``soc_dependent_time_constants``, ``self_heating``, ``soc_drift``.
+``soc_dependent_time_constants``, ``self_heating``, ``soc_drift``,
+``solid_diffusion``.
 
 Everything but self-heating is solved without a loop over samples (the
 linear recursions by a log-depth prefix scan); with self-heating the
@@ -106,6 +108,7 @@ from .hidden_effects import SelfHeating as SelfHeating
 from .hidden_effects import SensorOffset as SensorOffset
 from .hidden_effects import SlowBranch as SlowBranch
 from .hidden_effects import SocTimeConstants as SocTimeConstants
+from .hidden_effects import SolidDiffusion as SolidDiffusion
 from .parameters import TrueParameters as TrueParameters
 from .parameters import true_ocv as true_ocv
 from .parameters import true_ocv_table as true_ocv_table
@@ -125,6 +128,7 @@ __all__ = [
     "SimInfo",
     "SlowBranch",
     "SocTimeConstants",
+    "SolidDiffusion",
     "TrueParameters",
     "a123_like_ocv",
     "a123_like_params",

@@ -36,7 +36,8 @@ def true_model(
     linear between them), Butler-Volmer (exact), the slow branch (exact at the temperature
     knots), SoC-dependent time constants (the factor's logarithm sampled at the nodes),
     self-heating (the quasi-static reading of :class:`lpvjax.effects.SelfHeating`), the
-    sensor offset (:class:`lpvjax.effects.SocDrift`).  For tests of the effects library
+    sensor offset (:class:`lpvjax.effects.SocDrift`), solid diffusion (exact at the temperature
+    knots).  For tests of the effects library
     against this independent NumPy simulator.
     """
     import jax.numpy as jnp
@@ -91,4 +92,8 @@ def true_model(
     so = effects.soc_drift
     if so is not None:
         out.append(fx.SocDrift(jnp.asarray(100.0 * so.offset_a), jnp.asarray(0.0)))
+    sd = effects.solid_diffusion
+    if sd is not None:
+        tau = sd.tau_s * arrhenius(sd.tau_ea_j_per_mol, temps, params.t_ref_c)
+        out.append(fx.SolidDiffusion(jnp.asarray(np.log(tau)), jnp.asarray(np.log(sd.gain))))
     return fx.ExtendedModel(base, tuple(out)) if out else base

@@ -21,6 +21,7 @@ from .._effect_names import (
     SELF_HEATING,
     SOC_DEPENDENT_TIME_CONSTANTS,
     SOC_DRIFT,
+    SOLID_DIFFUSION,
 )
 from .cell import CellParameterError
 
@@ -160,6 +161,28 @@ class SensorOffset(eqx.Module):
     offset_a: float = 0.015
 
 
+class SolidDiffusion(eqx.Module):
+    """Solid-phase diffusion: the OCV at the terminals is that of the particles' surface SoC.
+
+    ``V = OCV(z - dz) + ...`` with the lag ``dz[k+1] = a_k dz[k] + (1 - a_k) gain tau
+    eta_k i_k / (3600 Q)``, ``a_k = exp(-dt_k / tau)``, from rest.  ``tau`` follows Arrhenius
+    from ``tau_s`` at the cell's reference temperature.  Defaults: ``tau = 60 s``,
+    ``gain = 2`` (a surface lag of 3.3 % of capacity in steady 1C at the reference
+    temperature, reached within minutes), activation energy 20 kJ/mol.  That is about a third
+    of what lpvjax fits to a PyBaMM DFN of the A123 cell (``Prada2013``: tau about 100 s,
+    gain about 3), so that the surface of the synthetic step tests, which end at 10 % SoC,
+    stays inside the OCV table at -5 degC.
+    """
+
+    tau_s: float = 60.0
+    gain: float = 2.0
+    tau_ea_j_per_mol: float = 20e3
+
+    def __check_init__(self):
+        _require(self, "tau_s", self.tau_s > 0, "a positive time constant in s")
+        _require(self, "gain", self.gain > 0, "a positive gain")
+
+
 #: The configuration class of each hidden effect, by its name (the vocabulary of
 #: :mod:`lpvjax._effect_names`, shared with :mod:`lpvjax.effects`).
 EFFECT_TYPES: dict[str, type[eqx.Module]] = {
@@ -170,6 +193,7 @@ EFFECT_TYPES: dict[str, type[eqx.Module]] = {
     SOC_DEPENDENT_TIME_CONSTANTS: SocTimeConstants,
     SELF_HEATING: SelfHeating,
     SOC_DRIFT: SensorOffset,
+    SOLID_DIFFUSION: SolidDiffusion,
 }
 
 #: The hidden effects' former names -> their names now (deprecated: accepted with a
@@ -205,7 +229,8 @@ class Effects(eqx.Module):
     (:class:`Hysteresis`), ``ocv_temperature`` (:class:`EntropicOCV`),
     ``current_dependent_resistance`` (:class:`ButlerVolmer`), ``missing_slow_branch``
     (:class:`SlowBranch`), ``soc_dependent_time_constants`` (:class:`SocTimeConstants`),
-    ``self_heating`` (:class:`SelfHeating`) and ``soc_drift`` (:class:`SensorOffset`).
+    ``self_heating`` (:class:`SelfHeating`), ``soc_drift`` (:class:`SensorOffset`) and
+    ``solid_diffusion`` (:class:`SolidDiffusion`).
     Use ``Effects(hysteresis=Hysteresis(m_v=0.02))`` for a tuned one,
     ``Effects.only("hysteresis", "self_heating")`` for defaults, and
     ``Effects.all()`` for every effect at its default magnitude.  The former names
@@ -219,6 +244,7 @@ class Effects(eqx.Module):
     soc_dependent_time_constants: SocTimeConstants | None = None
     self_heating: SelfHeating | None = None
     soc_drift: SensorOffset | None = None
+    solid_diffusion: SolidDiffusion | None = None
 
     def __init__(
         self,
@@ -229,6 +255,7 @@ class Effects(eqx.Module):
         soc_dependent_time_constants: SocTimeConstants | None = None,
         self_heating: SelfHeating | None = None,
         soc_drift: SensorOffset | None = None,
+        solid_diffusion: SolidDiffusion | None = None,
         **deprecated: eqx.Module | None,
     ):
         given = {
@@ -239,6 +266,7 @@ class Effects(eqx.Module):
             SOC_DEPENDENT_TIME_CONSTANTS: soc_dependent_time_constants,
             SELF_HEATING: self_heating,
             SOC_DRIFT: soc_drift,
+            SOLID_DIFFUSION: solid_diffusion,
         }
         for old, cfg in deprecated.items():
             if old not in DEPRECATED_NAMES:

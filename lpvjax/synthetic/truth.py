@@ -21,7 +21,7 @@ from ._evaluate import (
 )
 from ._profiles import linear_recurrence
 from .cell import CellParameterError, CellParams
-from .hidden_effects import Effects, Hysteresis
+from .hidden_effects import Effects, Hysteresis, SolidDiffusion
 
 
 class SimInfo(eqx.Module):
@@ -103,6 +103,33 @@ def _hysteresis(p: CellParams, h: Hysteresis | None, i, dt, eta_k, h0: float):
     last = np.maximum.accumulate(np.where(flowing, np.arange(i.size), -1))
     s = np.where(last >= 0, -np.sign(i[np.maximum(last, 0)]), np.sign(h0))
     return state, h.m_v * state + h.m0_v * s
+
+
+def _surface_ocv_shift(p: CellParams, sd: SolidDiffusion, i, z, dt, eta_k, temp_c):
+    """``OCV(z - dz) - OCV(z)`` (V): the surface SoC's lag ``dz`` behind the bulk (from rest).
+
+    A surface SoC beyond the table's SoC range reads the table's end segments extended
+    linearly, as :class:`lpvjax.ocv.OCVTable` does with ``extrapolate=True`` (near empty at a
+    high current the surface empties before the bulk: the voltage falls steeply, and a
+    cycler's cut-off stops the test).
+    """
+    tau = sd.tau_s * arrhenius(sd.tau_ea_j_per_mol, temp_c, p.t_ref_c)
+    lam = np.exp(-dt / tau[:-1])
+    rate = eta_k[:-1] * i[:-1] / (3600.0 * p.capacity_ah)
+    dz = linear_recurrence(lam, (1.0 - lam) * sd.gain * tau[:-1] * rate, 0.0)
+    return _extended_table_ocv_v(p, z - dz, temp_c) - table_ocv_v(p.ocv, z, temp_c)
+
+
+def _extended_table_ocv_v(p: CellParams, z, temp_c):
+    """The OCV table at ``z`` (V), its first and last segments extended linearly beyond its SoC range."""
+    soc = np.asarray(p.ocv.soc, np.float64)
+    inside = np.clip(z, soc[0], soc[-1])
+    out = table_ocv_v(p.ocv, inside, temp_c)
+    for a, b, edge in ((0, 1, z < soc[0]), (-2, -1, z > soc[-1])):
+        if edge.any():
+            va, vb = (table_ocv_v(p.ocv, np.full(z.shape, soc[k]), temp_c) for k in (a, b))
+            out = np.where(edge, out + (z - inside) * (vb - va) / (soc[b] - soc[a]), out)
+    return out
 
 
 def _electrical(p: CellParams, effects: Effects, i, z, charge, dt, temp_c):
@@ -206,6 +233,9 @@ def simulate_cell(
                 "the current."
             )
     ocv = table_ocv_v(p.ocv, z, temp) + entropic_term_v(effects, z, temp)
+    sd = effects.solid_diffusion
+    if sd is not None:  # the terminals see the equilibrium potential of the particles' surface
+        ocv = ocv + _surface_ocv_shift(p, sd, i, z, dt, eta_k, temp)
     clean = ocv + h_v - ohmic - np.sum(branch, axis=0)
     voltage = clean.copy()
     if noise_std > 0:
