@@ -34,7 +34,7 @@ from ._response import (
     to_params,
 )
 from .data import Test
-from .effects import Effect, effect_class, split_model
+from .effects import Effect, ExtendedModel, effect_class, split_model
 from .errors import DiagnoseError
 from .ocv import OCVTable
 from .simulate import PAD_MULTIPLE
@@ -410,3 +410,49 @@ def score_candidate(
                      bic_gain=float(bic), n_parameters=int(k), fit_rms_before_mv=fit0, fit_rms_after_mv=fit1,
                      held_rms_before_mv=held0, held_rms_after_mv=held1, base_step=float(ref_fraction),
                      parameters=added.physical(), effect=added, model=ext, implausible=why)
+
+
+def unscored_candidate(
+    model,
+    name: str,
+    fit: list[Test],
+    held: list[Test],
+    ocv: OCVTable,
+    *,
+    base_fit: list[np.ndarray] | None = None,
+    base_held: list[np.ndarray] | None = None,
+    strict: bool = True,
+) -> Candidate:
+    """Effect ``name`` at its best start (by the simulated fit error), not scored: for an effect
+    that :func:`lpvjax.diagnose.diagnose` confirms by a full joint refit whatever its linearised
+    score (``Effect.confirm_always``), so that the linearised fits, which cannot see its gain,
+    are not paid for.  ``score``, ``bic_gain`` and the RMS figures after are NaN (the refit gives them).
+    ``strict`` as in :func:`score_candidate`."""
+    cls = effect_class(name)
+    base, effects = split_model(model)
+    if name in [e.name for e in effects]:
+        raise DiagnoseError(f"the model already has the effect {name!r}; score another one.")
+    starts = cls.starts(base)
+    _check_enough(fit, starts[0].n_parameters, name)
+    nan = float("nan")
+    reason = starts[0].check_data(fit)
+    if reason is not None:
+        if strict:
+            raise DiagnoseError(f"cannot score {name!r} on these tests: {reason}")
+        return Candidate(name=name, summary=cls.summary, score=0.0, significant=False, bic_gain=nan,
+                         n_parameters=starts[0].n_parameters, fit_rms_before_mv=nan, fit_rms_after_mv=nan,
+                         held_rms_before_mv=nan, held_rms_after_mv=nan, parameters={}, effect=None,
+                         skipped=reason)
+    if base_fit is None or base_held is None:
+        base_fit, base_held = residuals_split(model, fit, held, ocv)
+    trials = []
+    for st in starts:
+        ext = ExtendedModel(base, effects + (st,))
+        res, res_held = residuals_split(ext, fit, held, ocv)
+        trials.append((_nan_last(_sse(res)), len(trials), ext, res, res_held))
+    ext = min(trials, key=lambda x: x[:2])[2]
+    added = ext.effects[-1]
+    return Candidate(name=name, summary=cls.summary, score=nan, significant=False, bic_gain=nan,
+                     n_parameters=int(added.n_parameters), fit_rms_before_mv=_rms_mv(base_fit),
+                     fit_rms_after_mv=nan, held_rms_before_mv=_rms_mv(base_held), held_rms_after_mv=nan,
+                     parameters=added.physical(), effect=added, model=ext, implausible=added.implausible())

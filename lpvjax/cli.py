@@ -245,10 +245,21 @@ def cmd_fit(args) -> int:
         save_model(fit.model, out, metadata("subspace", "not finished: refinement was running or interrupted"))
         _say(f"wrote the subspace model to {out}; it is replaced by the refined one when refinement ends")
         try:
-            model, kind, status, message = _refine_step(fit.model, campaign, args.max_steps, args.effects)
+            model, kind, status, message = _refine_step(fit.model, campaign, args.max_steps)
         except KeyboardInterrupt:
             save_model(fit.model, out, metadata("subspace", "interrupted"))
             raise Interrupted(f"interrupted during refinement; {out} holds the unrefined subspace model") from None
+        if args.effects and status.improved:
+            # the refined model is kept on disk first: an interrupted effect search does not lose it
+            save_model(model, out, metadata(kind, f"{message}; the effect search was running or interrupted"))
+            try:
+                from .pipeline import campaign_ocv
+
+                model = _add_effects(model, campaign.select(role="fit"), campaign_ocv(campaign), args.effects)
+            except KeyboardInterrupt:
+                save_model(model, out, metadata(kind, f"{message}; the effect search was interrupted"))
+                raise Interrupted(f"interrupted during the effect search; {out} holds the refined model "
+                                  "without the effects") from None
     meta = metadata(kind, message)
     added = [n for n in getattr(model, "effect_names", ()) if n not in getattr(fit.model, "effect_names", ())]
     if added:
@@ -261,9 +272,8 @@ def cmd_fit(args) -> int:
     return EXIT_OK
 
 
-def _refine_step(model, campaign, max_steps: int, effects: Sequence[str] = ()):
-    """Joint refinement on the campaign's fit tests; prints RMS before/after per test.  Then each of
-    ``effects`` that is significant on the fit tests is added and refitted (:func:`_add_effects`).
+def _refine_step(model, campaign, max_steps: int):
+    """Joint refinement on the campaign's fit tests; prints RMS before/after per test.
 
     Returns ``(model, kind, status, message)`` (a :class:`~lpvjax.refine.Status` and its text); on
     a failed solve the model is the starting one (``refine`` never loses it) and ``kind`` stays
@@ -273,9 +283,8 @@ def _refine_step(model, campaign, max_steps: int, effects: Sequence[str] = ()):
     from .refine import refine
 
     tests = campaign.select(role="fit")
-    ocv = campaign_ocv(campaign)
     _say(f"refining jointly on {len(tests)} fit tests (Levenberg-Marquardt, up to {max_steps} steps) ...")
-    res = refine(model, tests, ocv, max_steps=max_steps, progress=_progress_line)
+    res = refine(model, tests, campaign_ocv(campaign), max_steps=max_steps, progress=_progress_line)
     _say("")
     _print_table(
         [[s.rsplit("/", 1)[-1], f"{b:.3f}", f"{a:.3f}"] for s, b, a in zip(res.sources, res.rms_before_mv, res.rms_after_mv)],
@@ -285,7 +294,7 @@ def _refine_step(model, campaign, max_steps: int, effects: Sequence[str] = ()):
          f"{res.seconds:.1f} s")
     if not res.status.improved:
         return model, "subspace", res.status, res.message
-    return _add_effects(res.model, tests, ocv, effects), "refined", res.status, res.message
+    return res.model, "refined", res.status, res.message
 
 
 def _add_effects(model, tests, ocv, effects: Sequence[str]):
@@ -304,8 +313,9 @@ def _add_effects(model, tests, ocv, effects: Sequence[str]):
         for c in d.candidates:
             if c.name in effects and not c.significant and c.name not in [r.effect for r in wf.repairs]:
                 why = c.implausible or c.skipped or (
-                    f"fit RMS {c.fit_rms_before_mv:.3f} -> {c.fit_rms_after_mv:.3f} mV (linearised), refit score "
-                    f"{c.refit_score:+.3f}: below the significance criteria")
+                    f"after its joint refit the fit RMS falls by {c.refit_score:+.1%}, the information criterion "
+                    f"gains {c.refit_bic_gain:.1f} and the ablation {c.ablation_gain:+.1%}: not significant "
+                    "(lpvjax.diagnose's criteria)")
                 _say(f"not added {c.name}: {why}")
     return wf.model
 

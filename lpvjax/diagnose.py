@@ -54,6 +54,7 @@ from ._scoring import effective_samples as effective_samples
 from ._scoring import residuals_split
 from ._scoring import residuals_v as residuals_v
 from ._scoring import score_candidate as score_candidate
+from ._scoring import unscored_candidate
 from ._scoring import split_tests as split_tests
 from .data import Test
 from .effects import EFFECTS, Effect, ExtendedModel, effect_class, split_model
@@ -131,10 +132,12 @@ class Diagnosis:
             if c.skipped:
                 rows.append([c.name, "-", "-", "-", str(c.n_parameters), "-", "-", "-", "skipped (below)"])
                 continue
-            rows.append([c.name, f"{c.score:+.3f}", "-" if not np.isfinite(c.refit_score) else f"{c.refit_score:+.3f}",
-                         f"{c.bic_gain:.1f}", str(c.n_parameters), f"{c.base_step:g}",
-                         f"{c.fit_rms_before_mv:.3f} -> {c.fit_rms_after_mv:.3f}",
-                         "-" if not np.isfinite(c.held_rms_before_mv)
+            rows.append([c.name, "-" if np.isnan(c.score) else f"{c.score:+.3f}",
+                         "-" if not np.isfinite(c.refit_score) else f"{c.refit_score:+.3f}",
+                         "-" if np.isnan(c.bic_gain) else f"{c.bic_gain:.1f}", str(c.n_parameters),
+                         f"{c.base_step:g}",
+                         "-" if np.isnan(c.fit_rms_after_mv) else f"{c.fit_rms_before_mv:.3f} -> {c.fit_rms_after_mv:.3f}",
+                         "-" if not np.isfinite(c.held_rms_before_mv) or np.isnan(c.held_rms_after_mv)
                          else f"{c.held_rms_before_mv:.3f} -> {c.held_rms_after_mv:.3f}",
                          "yes" if c.significant else ("no (implausible)" if c.implausible else "no")])
         widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
@@ -143,8 +146,8 @@ class Diagnosis:
         lines += [f"skipped {c.name}: {c.skipped}" for c in self.candidates if c.skipped]
         lines += [f"implausible {c.name}: {c.implausible}" for c in self.candidates if c.implausible]
         lines.append("score: linearised refit (variable projection), against the model refitted without the effect "
-                     "(base step: the share of its own resistance step that fits best); refit: full joint refit of "
-                     "the contenders")
+                     "(base step: the share of its own resistance step that fits best; '-': not scored, refitted "
+                     "whatever its score); refit: full joint refit of the contenders")
         lines.append(f"named: {self.best}")
         return "\n".join(lines)
 
@@ -207,7 +210,8 @@ def diagnose(
             ``refit_steps`` LM steps); of those significant after it (module docstring), the
             one with the lowest held-out RMS is named.  Effects that mimic each other in the
             linearised score are told apart here.  An effect with ``confirm_always``
-            (:class:`~lpvjax.effects.SolidDiffusion`) is confirmed whatever its score.
+            (:class:`~lpvjax.effects.SolidDiffusion`) is not scored (its gain is invisible to the
+            linearisation) and goes to the confirming refit from its best start.
             ``confirm=0`` names by the linearised criteria alone (fast, less reliable).
         refit_options: the settings of those confirming refits (default
             :data:`REPAIR_OPTIONS`); ``refit_steps`` (default 60) overrides its ``max_steps``.
@@ -227,11 +231,15 @@ def diagnose(
     from .localise import localise
 
     loc = localise(_records(fit + held, base_fit + base_held))
-    linear = _Linearisation(model, fit, ocv)
-    scored = [score_candidate(model, n, fit, held, ocv, linear=linear, base_fit=base_fit, base_held=base_held,
+    # an effect confirmed whatever its linearised score (Effect.confirm_always) is not scored
+    unscored = [n for n in candidates if effect_class(n).confirm_always and confirm > 0]
+    linear = _Linearisation(model, fit, ocv) if len(unscored) < len(candidates) else None
+    scored = [unscored_candidate(model, n, fit, held, ocv, base_fit=base_fit, base_held=base_held, strict=strict)
+              if n in unscored else
+              score_candidate(model, n, fit, held, ocv, linear=linear, base_fit=base_fit, base_held=base_held,
                               bic_margin=bic_margin, min_improvement=min_improvement, max_steps=max_steps,
                               strict=strict) for n in candidates]
-    scored.sort(key=lambda c: (c.skipped is not None, -c.score))
+    scored.sort(key=lambda c: (c.skipped is not None, not np.isfinite(c.score), -np.nan_to_num(c.score)))
     if confirm <= 0:  # no confirmation: the linearised criteria decide
         best = next((c.name for c in scored if c.significant), "none")
         return Diagnosis(best=best, candidates=tuple(scored), localisation=loc, fit_rms_mv=_rms_mv(base_fit),
@@ -518,7 +526,9 @@ def find_effects(
         if d.best == "none":
             stopped = "no significant effect left"
             break
-        say(f"round {k + 1}: {d.best} (score {d.candidate(d.best).score:.3f}); refitting jointly ...")
+        c = d.candidate(d.best)
+        how = f"score {c.score:.3f}" if np.isfinite(c.score) else f"refit {c.refit_score:+.3f}"
+        say(f"round {k + 1}: {d.best} ({how}); refitting jointly ...")
         r = repair(model, tests, ocv, d.best, diagnosis=d, options=opt)
         if not r.rms_after_mv < r.rms_before_mv:
             stopped = (f"adding {d.best} did not lower the RMS error after the joint refit "

@@ -11,6 +11,7 @@ import sys
 import textwrap
 import warnings
 
+import equinox as eqx
 import numpy as np
 import pytest
 
@@ -363,6 +364,31 @@ def test_refine_interrupt_keeps_subspace_model(camp, tmp_path, capsys, monkeypat
     model, meta = load_model(out)
     assert seen["on_disk"] == "subspace" and meta["kind"] == "subspace" and meta["refinement_status"] == "interrupted"
     np.testing.assert_array_equal(np.asarray(model.r0_coef), np.asarray(fit.model.r0_coef))
+
+
+def test_an_interrupted_effect_search_keeps_the_refined_model(camp, tmp_path, capsys, monkeypatch):
+    import lpvjax.cli
+    import lpvjax.pipeline
+    from lpvjax.refine import Status
+
+    fit = lpvjax.pipeline.CampaignFit(_tiny_model(), (), 1, ((15.0, 1), (35.0, 1)))
+    refined = eqx.tree_at(lambda m: m.r0_coef, fit.model, fit.model.r0_coef * 1.1)
+    monkeypatch.setattr(lpvjax.pipeline, "fit_campaign", lambda *a, **k: fit)
+    monkeypatch.setattr(lpvjax.cli, "_refine_step", lambda *a: (refined, "refined", Status.CONVERGED, "converged"))
+    seen = {}
+
+    def search_interrupted(model, tests, ocv, effects):
+        seen["on_disk"] = load_model(out)[1]["kind"]  # the refined model, written before the search
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(lpvjax.cli, "_add_effects", search_interrupted)
+    out = tmp_path / "m.json"
+    assert main(["fit", str(camp), "--refine", "-o", str(out)]) == 130
+    assert f"interrupted during the effect search; {out} holds the refined model" in capsys.readouterr().err
+    model, meta = load_model(out)
+    assert seen["on_disk"] == "refined" and meta["kind"] == "refined"
+    assert meta["refinement_status"] == "converged; the effect search was interrupted"
+    np.testing.assert_array_equal(np.asarray(model.r0_coef), np.asarray(refined.r0_coef))
 
 
 @pytest.mark.parametrize("value, message", [
