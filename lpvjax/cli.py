@@ -767,8 +767,11 @@ def _demo_diagnosis(out: Path, seed: int) -> tuple[list[str], list[tuple[str, fl
     plain = refine(fit_campaign(twin, order=2, kinetics=False).model, twin.select(role="fit"), twin.ocv, max_steps=30).model
     stages.append(("twin campaign: plain LPV model (subspace + refine)", time.perf_counter() - t0))
     t0 = time.perf_counter()
-    wf = find_effects(plain, [t for t in twin.tests if t.role in ("fit", "validate")], twin.ocv, max_rounds=1)
-    stages.append(("twin campaign: diagnosis (7 candidates) + repair", time.perf_counter() - t0))
+    # the effects lpvjax fit --refine tries itself (solid_diffusion) are left to it, as after fit --refine
+    wf = find_effects(plain, [t for t in twin.tests if t.role in ("fit", "validate")], twin.ocv, max_rounds=1,
+                      skip=FIT_EFFECTS)
+    stages.append(("twin campaign: diagnosis + repair", time.perf_counter() - t0))
+    lines.append(f"({', '.join(FIT_EFFECTS)}, which lpvjax fit --refine tries itself, is left to it)")
     d = wf.diagnoses[0]
     lines.append("where the residual lives (largest RMS):")
     lines += [f"  - {line}" for line in d.localisation.hotspots(3)]

@@ -184,6 +184,7 @@ def diagnose(
     ocv: OCVTable,
     *,
     candidates: Sequence[str] | None = None,
+    skip: Sequence[str] = (),
     bic_margin: float = 10.0,
     min_improvement: float = 0.05,
     max_steps: int = 40,
@@ -202,6 +203,8 @@ def diagnose(
         candidates: effect names to score (default: every effect of the library not yet in the
             model; those the data cannot identify are skipped, with the reason). Named
             explicitly, an effect the data cannot identify is an error.
+        skip: effect names left out of the default candidates (e.g. those already tried, as
+            ``lpvjax fit --refine`` tries :data:`FIT_EFFECTS`); only without ``candidates``.
         bic_margin, min_improvement: the significance thresholds (module docstring).
         max_steps: Levenberg-Marquardt steps per candidate fit.
         confirm, confirm_ratio, refit_steps: the candidates with a positive linearised score
@@ -223,8 +226,12 @@ def diagnose(
     _check_match(model, fit + held)
     _, effects = split_model(model)
     strict = candidates is not None
+    for n in skip:
+        effect_class(n)  # unknown names fail before any work
     if candidates is None:
-        candidates = [n for n in DEFAULT_CANDIDATES if n not in [e.name for e in effects]]
+        candidates = [n for n in DEFAULT_CANDIDATES if n not in [e.name for e in effects] and n not in skip]
+    elif skip:
+        raise DiagnoseError("diagnose: give candidates or skip, not both (skip leaves effects out of the default list).")
     for n in candidates:
         effect_class(n)  # unknown names fail before any work
     base_fit, base_held = residuals_split(model, fit, held, ocv)
@@ -489,6 +496,7 @@ def find_effects(
     *,
     max_rounds: int = 3,
     candidates: Sequence[str] | None = None,
+    skip: Sequence[str] = (),
     bic_margin: float = 10.0,
     min_improvement: float = 0.05,
     max_steps: int | None = None,
@@ -503,7 +511,7 @@ def find_effects(
     ``first`` is a :func:`diagnose` of ``model`` on these tests already made: the first round
     uses it (and its confirming refit) instead of diagnosing again.  ``options`` are the
     settings of each round's repair refit (default :data:`REPAIR_OPTIONS`); ``max_steps``
-    (default 60) overrides its step budget.
+    (default 60) overrides its step budget.  ``candidates`` and ``skip`` as in :func:`diagnose`.
     """
     opt = options or REPAIR_OPTIONS
     opt = opt if max_steps is None else opt.with_(max_steps=max_steps)
@@ -512,7 +520,8 @@ def find_effects(
     stopped = f"round limit ({max_rounds}) reached"
     for k in range(max_rounds):
         _, effects = split_model(model)
-        names = [n for n in (candidates or DEFAULT_CANDIDATES) if n not in [e.name for e in effects]]
+        names = [n for n in (candidates or DEFAULT_CANDIDATES) if n not in [e.name for e in effects]
+                 and n not in skip]
         if not names:
             stopped = "every candidate effect is in the model"
             break
@@ -521,6 +530,7 @@ def find_effects(
         else:
             say(f"round {k + 1}: scoring {len(names)} candidate effects ...")
             d = diagnose(model, tests, ocv, candidates=names if candidates is not None else None,
+                         skip=() if candidates is not None else skip,
                          bic_margin=bic_margin, min_improvement=min_improvement)
         diagnoses.append(d)
         if d.best == "none":

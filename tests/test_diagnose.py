@@ -254,3 +254,34 @@ def test_hysteresis_with_a_negative_magnitude_or_no_settling_is_implausible():
     assert hyst([-0.5, 12.2], 5.0).implausible() is None  # within 1 mV of zero: noise
     assert "negative" in hyst([-6.8, 3.6], 5.0).implausible()
     assert "settles only every 2 of SoC" in hyst([8.6, 12.2], 0.5).implausible()
+
+
+def test_an_effect_confirmed_whatever_its_score_is_refitted_without_the_linearisation(monkeypatch):
+    """solid_diffusion (Effect.confirm_always) goes to its full refit from its best start; the
+    linearisation, which cannot see its gain, is not built for it.  On this equivalent-circuit
+    campaign (no diffusion) the refit finds nothing and it is not named."""
+    import importlib
+
+    import numpy as np
+
+    dg = importlib.import_module("lpvjax.diagnose")  # the module (lpvjax.diagnose is also the function)
+    c, model = _small()
+
+    def no_linearisation(*a, **k):
+        raise AssertionError("the linearisation was built")
+
+    monkeypatch.setattr(dg, "_Linearisation", no_linearisation)
+    d = diagnose(model, _tests(c), c.ocv, candidates=["solid_diffusion"])
+    cand = d.candidate("solid_diffusion")
+    assert np.isnan(cand.score) and np.isfinite(cand.refit_score) and d.repair_of("solid_diffusion") is not None
+    assert d.best == "none" and not cand.significant
+    row = next(line for line in d.format().splitlines() if line.startswith("solid_diffusion"))
+    assert row.split()[1] == "-"  # not scored
+
+
+def test_skip_leaves_effects_out_and_is_checked():
+    c, model = _small()
+    with pytest.raises(LpvjaxError, match=r"unknown effect 'hysterisis'"):
+        diagnose(model, _tests(c), c.ocv, skip=["hysterisis"])
+    with pytest.raises(DiagnoseError, match=r"give candidates or skip, not both"):
+        diagnose(model, _tests(c), c.ocv, candidates=["hysteresis"], skip=["soc_drift"])
