@@ -260,6 +260,9 @@ def cmd_fit(args) -> int:
                 save_model(model, out, metadata(kind, f"{message}; the effect search was interrupted"))
                 raise Interrupted(f"interrupted during the effect search; {out} holds the refined model "
                                   "without the effects") from None
+            except LpvjaxError as e:  # e.g. an effect these tests cannot identify: the refined model stands
+                _say(f"lpvjax fit: the effect search stopped: {e} The refined model is kept without the effects.")
+                message = f"{message}; the effect search stopped: {clip(str(e), 200)}"
     meta = metadata(kind, message)
     added = [n for n in getattr(model, "effect_names", ()) if n not in getattr(fit.model, "effect_names", ())]
     if added:

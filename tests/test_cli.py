@@ -300,3 +300,22 @@ def test_demo_twin_diagnosis_runs_in_its_own_process(tmp_path, capsys):
     meta = json.loads((out / "model_repaired.json").read_text())["metadata"]
     assert meta["effects_added"] == ["hysteresis"]
     assert (out / "figures" / "discrepancy_report.png").is_file()
+
+
+def test_a_failed_effect_search_keeps_the_refined_model(small_campaign, tmp_path, capsys, monkeypatch):
+    import importlib
+
+    from lpvjax.errors import DiagnoseError
+
+    diagnose_module = importlib.import_module("lpvjax.diagnose")
+
+    def failing(*a, **k):
+        raise DiagnoseError("cannot score 'solid_diffusion' on these tests: injected.")
+
+    monkeypatch.setattr(diagnose_module, "find_effects", failing)
+    out = tmp_path / "r.json"
+    assert main(["fit", str(small_campaign), "--order", "2", "--block-rows", "20", "--refine", "--max-steps", "3",
+                 "-o", str(out)]) == 0
+    assert "the effect search stopped: cannot score 'solid_diffusion' on these tests: injected." in capsys.readouterr().err
+    meta = json.loads(out.read_text())["metadata"]
+    assert meta["kind"] == "refined" and "effect search stopped" in meta["refinement_status"]
