@@ -320,6 +320,29 @@ def _check_enough(fit: list[Test], k: int, name: str) -> None:
         )
 
 
+def _checked(model, name: str, fit: list[Test], strict: bool):
+    """``(class, base, effects, skipped)`` of candidate ``name`` for ``model``: the checks both
+    scorings share (not yet in the model, enough samples, identifiable by ``fit``).  ``skipped``
+    is the :class:`Candidate` that says why the data cannot identify it (an error with
+    ``strict``), else ``None``."""
+    cls = effect_class(name)
+    base, effects = split_model(model)
+    if name in [e.name for e in effects]:
+        raise DiagnoseError(f"the model already has the effect {name!r}; score another one.")
+    probe = cls.starts(base)[0]
+    _check_enough(fit, probe.n_parameters, name)
+    reason = probe.check_data(fit)
+    if reason is None:
+        return cls, base, effects, None
+    if strict:
+        raise DiagnoseError(f"cannot score {name!r} on these tests: {reason}")
+    nan = float("nan")
+    return cls, base, effects, Candidate(name=name, summary=cls.summary, score=0.0, significant=False, bic_gain=nan,
+                                         n_parameters=probe.n_parameters, fit_rms_before_mv=nan,
+                                         fit_rms_after_mv=nan, held_rms_before_mv=nan, held_rms_after_mv=nan,
+                                         parameters={}, effect=None, skipped=reason)
+
+
 def score_candidate(
     model,
     name: str,
@@ -352,21 +375,9 @@ def score_candidate(
     simulating those models.  With
     ``strict`` an effect these tests cannot identify is an error, otherwise it comes back
     ``skipped`` with the reason."""
-    cls = effect_class(name)
-    base, effects = split_model(model)
-    if name in [e.name for e in effects]:
-        raise DiagnoseError(f"the model already has the effect {name!r}; score another one.")
-    probe = cls.starts(base)[0]
-    _check_enough(fit, probe.n_parameters, name)
-    reason = probe.check_data(fit)
-    if reason is not None:
-        if strict:
-            raise DiagnoseError(f"cannot score {name!r} on these tests: {reason}")
-        nan = float("nan")
-        return Candidate(name=name, summary=cls.summary, score=0.0, significant=False, bic_gain=nan,
-                         n_parameters=probe.n_parameters, fit_rms_before_mv=nan, fit_rms_after_mv=nan,
-                         held_rms_before_mv=nan, held_rms_after_mv=nan, parameters={}, effect=None,
-                         skipped=reason)
+    cls, base, _, skipped = _checked(model, name, fit, strict)
+    if skipped is not None:
+        return skipped
     linear = _Linearisation(model, fit, ocv) if linear is None else linear
     if base_fit is None or base_held is None:
         base_fit, base_held = residuals_split(model, fit, held, ocv)
@@ -391,7 +402,7 @@ def score_candidate(
     if not trials or not np.isfinite(ref):
         nan = float("nan")
         return Candidate(name=name, summary=cls.summary, score=-np.inf, significant=False, bic_gain=nan,
-                         n_parameters=probe.n_parameters, fit_rms_before_mv=_rms_mv(base_fit),
+                         n_parameters=starts[0].n_parameters, fit_rms_before_mv=_rms_mv(base_fit),
                          fit_rms_after_mv=nan, held_rms_before_mv=_rms_mv(base_held), held_rms_after_mv=nan,
                          parameters={}, effect=None, skipped="its fit diverged (non-finite simulation)")
     sse1, _, ext, after_fit, after_held = min(trials, key=lambda x: x[0])
@@ -428,25 +439,14 @@ def unscored_candidate(
     score (``Effect.confirm_always``), so that the linearised fits, which cannot see its gain,
     are not paid for.  ``score``, ``bic_gain`` and the RMS figures after are NaN (the refit gives them).
     ``strict`` as in :func:`score_candidate`."""
-    cls = effect_class(name)
-    base, effects = split_model(model)
-    if name in [e.name for e in effects]:
-        raise DiagnoseError(f"the model already has the effect {name!r}; score another one.")
-    starts = cls.starts(base)
-    _check_enough(fit, starts[0].n_parameters, name)
+    cls, base, effects, skipped = _checked(model, name, fit, strict)
+    if skipped is not None:
+        return skipped
     nan = float("nan")
-    reason = starts[0].check_data(fit)
-    if reason is not None:
-        if strict:
-            raise DiagnoseError(f"cannot score {name!r} on these tests: {reason}")
-        return Candidate(name=name, summary=cls.summary, score=0.0, significant=False, bic_gain=nan,
-                         n_parameters=starts[0].n_parameters, fit_rms_before_mv=nan, fit_rms_after_mv=nan,
-                         held_rms_before_mv=nan, held_rms_after_mv=nan, parameters={}, effect=None,
-                         skipped=reason)
     if base_fit is None or base_held is None:
         base_fit, base_held = residuals_split(model, fit, held, ocv)
     trials = []
-    for st in starts:
+    for st in cls.starts(base):
         ext = ExtendedModel(base, effects + (st,))
         res, res_held = residuals_split(ext, fit, held, ocv)
         trials.append((_nan_last(_sse(res)), len(trials), ext, res, res_held))
