@@ -57,6 +57,8 @@ from .refine import RefineOptions as RefineOptions
 from .refine import RefineResult as RefineResult
 from .refine import Status as Status
 from .refine import refine as refine
+from .rests import leading_rests as leading_rests
+from .rests import temperature_slopes as temperature_slopes
 from .scheduling import check_excitation as check_excitation
 from .scheduling import scheduling_input as scheduling_input
 from .scheduling import spline_basis as spline_basis

@@ -116,8 +116,15 @@ class Candidate:
             held-out RMS): the part of the gain the effect itself carries, not the refit of the
             rest.
         implausible: why the fitted parameters are physically implausible
-            (:meth:`~lpvjax.effects.Effect.implausible`), or ``None``; an implausible candidate
+            (:meth:`~lpvjax.effects.Effect.implausible`, or a temperature slope of the rested
+            voltage that the tests' opening rests refute), or ``None``; an implausible candidate
             is never significant.
+        rest_evidence: what the tests' opening rests (:mod:`lpvjax.rests`) say of an effect that
+            changes the rested voltage with temperature, or ``None``.
+        measured_at_rest: whether those rests show the effect (a significant slope that the
+            fitted effect reproduces): :func:`lpvjax.diagnose` then asks of its refit only that
+            it lowers the held-out error, and names it before the effects inferred from the
+            dynamics alone.
     """
 
     name: str
@@ -139,12 +146,15 @@ class Candidate:
     refit_bic_gain: float = float("nan")
     ablation_gain: float = float("nan")
     implausible: str | None = None
+    rest_evidence: str | None = None
+    measured_at_rest: bool = False
 
     def to_dict(self) -> dict:
         out = {k: getattr(self, k) for k in ("name", "score", "refit_score", "significant", "bic_gain",
                                               "refit_bic_gain", "ablation_gain", "n_parameters",
                                               "fit_rms_before_mv", "fit_rms_after_mv", "held_rms_before_mv",
-                                              "held_rms_after_mv", "base_step", "skipped", "implausible")}
+                                              "held_rms_after_mv", "base_step", "skipped", "implausible",
+                                              "rest_evidence", "measured_at_rest")}
         out["parameters"] = self.parameters
         return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in out.items()}
 

@@ -36,6 +36,16 @@ if, after its refit, all hold:
    ``min_improvement`` (ablation): the gain is the effect's, not that of the
    extra refit steps the rest of the model got.
 
+An effect that changes the rested voltage with temperature (``ocv_temperature``) is also
+held against the tests' opening rests (:mod:`lpvjax.rests`: the OCV that each test reads
+after its soak, a model-free measurement).  Where its slope at a rest's SoC disagrees with
+the measured one it is implausible.  Where the rests show a significant slope and the
+effect reproduces it, it is *measured at rest*: criteria 2 and 3 then ask only that the
+held-out error falls (the model's slow branches absorb an OCV offset on the tests they were
+fitted to, so that on the DFN entropic campaign even the true entropic term lowers the
+held-out error by under 1 %), and it is named before the effects inferred from the dynamics
+alone, whose fits would otherwise absorb part of the OCV error first.
+
 Of those, the one with the lowest held-out RMS error is named; when none
 passes, the answer is ``"none"``.
 """
@@ -62,6 +72,7 @@ from .errors import DiagnoseError as DiagnoseError
 from .model import check_temperatures
 from .ocv import OCVTable
 from .refine import RefineOptions, Status, refine
+from .rests import RestSlope, leading_rests, temperature_slopes
 from .trim import trim_knees
 
 __all__ = [
@@ -99,6 +110,9 @@ class Diagnosis:
         fit_rms_mv, held_rms_mv: the model's RMS error (mV) on the fit and held-out tests.
         fit_sources, held_sources: which tests were used for what.
         repairs: the full joint refits of the contenders (:class:`Repair`), best first.
+        rest_slopes: the temperature slopes of the OCV that the tests' opening rests measure
+            (:func:`lpvjax.rests.temperature_slopes`), one per initial SoC; empty when no
+            tests open with a rest at temperatures 10 K or more apart.
     """
 
     best: str
@@ -109,6 +123,7 @@ class Diagnosis:
     fit_sources: tuple[str, ...]
     held_sources: tuple[str, ...]
     repairs: tuple = ()
+    rest_slopes: tuple[RestSlope, ...] = ()
 
     def repair_of(self, name: str):
         """The confirming refit of contender ``name``, or ``None``."""
@@ -122,8 +137,11 @@ class Diagnosis:
 
     def format(self) -> str:
         """The report as text: localisation tables, then the candidates."""
-        lines = [self.localisation.format(), "",
-                 (f"candidate effects (fitted to the residual of the fit tests ({len(self.fit_sources)}), judged on "
+        lines = [self.localisation.format(), ""]
+        if self.rest_slopes:
+            lines += ["OCV at the tests' opening rests (measured - OCV table, fitted as c + s (T - T_ref)):",
+                      *[f"- {g.describe()}" for g in self.rest_slopes], ""]
+        lines += [(f"candidate effects (fitted to the residual of the fit tests ({len(self.fit_sources)}), judged on "
                   f"the held-out tests ({len(self.held_sources)})):")]
         head = ["effect", "score", "refit", "BIC gain", "k", "base step", "fit RMS/mV", "held-out RMS/mV",
                 "significant"]
@@ -145,6 +163,7 @@ class Diagnosis:
             lines.append("  ".join(x.ljust(w) for x, w in zip(r, widths)))
         lines += [f"skipped {c.name}: {c.skipped}" for c in self.candidates if c.skipped]
         lines += [f"implausible {c.name}: {c.implausible}" for c in self.candidates if c.implausible]
+        lines += [f"measured at rest {c.name}: {c.rest_evidence}" for c in self.candidates if c.measured_at_rest]
         lines.append("score: linearised refit (variable projection), against the model refitted without the effect "
                      "(base step: the share of its own resistance step that fits best; '-': not scored, refitted "
                      "whatever its score); refit: full joint refit of the contenders")
@@ -155,6 +174,7 @@ class Diagnosis:
         return {"best": self.best, "fit_rms_mv": self.fit_rms_mv,
                 "held_rms_mv": self.held_rms_mv if np.isfinite(self.held_rms_mv) else None,
                 "candidates": [c.to_dict() for c in self.candidates],
+                "rest_slopes": [g.to_dict() for g in self.rest_slopes],
                 "localisation": self.localisation.to_dict()}
 
     def figure(self):
@@ -162,6 +182,40 @@ class Diagnosis:
         from .plots import discrepancy_report
 
         return discrepancy_report(self.localisation)
+
+
+def _with_rest_check(c: Candidate, effect: Effect | None, knots, slopes: Sequence[RestSlope]) -> Candidate:
+    """``c`` with :func:`_rest_check` of ``effect`` recorded; a refuted effect is implausible."""
+    measured, refuted, text = _rest_check(effect, knots, slopes)
+    why = c.implausible or refuted
+    return dataclasses.replace(c, rest_evidence=text, measured_at_rest=measured and why is None, implausible=why,
+                               significant=c.significant and why is None)
+
+
+def _rest_check(effect: Effect | None, knots, slopes: Sequence[RestSlope]) -> tuple[bool, str | None, str | None]:
+    """What the tests' opening rests say of ``effect``: ``(measured, refuted, evidence)``.
+
+    For each SoC at which the rests give a temperature slope (:func:`lpvjax.rests.temperature_slopes`)
+    the effect's own slope there (``Effect.rest_slope_mv_per_k``) is compared with it, within
+    :meth:`~lpvjax.rests.RestSlope.tolerance_mv_per_k`.  ``measured``: every slope agrees and one is
+    significant; ``refuted``: why one disagrees (a sentence), else ``None``; ``evidence``: the
+    comparison as text, or ``None`` when the effect leaves the rested voltage alone or there
+    are no slopes.
+    """
+    if effect is None or not slopes:
+        return False, None, None
+    pairs = [(g, effect.rest_slope_mv_per_k(g.soc, knots)) for g in slopes]
+    pairs = [(g, m) for g, m in pairs if m is not None]
+    if not pairs:
+        return False, None, None
+    text = "; ".join(f"{g.describe()}, the fitted term {m:+.3f} mV/K" for g, m in pairs)
+    bad = [(g, m) for g, m in pairs if abs(m - g.slope_mv_per_k) > g.tolerance_mv_per_k()]
+    if bad:
+        g, m = bad[0]
+        return False, (f"the tests' opening rests give the OCV a temperature slope of {g.slope_mv_per_k:+.3f} +- "
+                       f"{g.se_mv_per_k:.3f} mV/K at SoC {g.soc:.2f}, the fitted term {m:+.3f} mV/K: it absorbs "
+                       "another error (check the OCV table and the tests' initial SoC)"), text
+    return any(g.significant for g, _ in pairs), None, text
 
 
 def _check_match(model, tests: Sequence[Test]) -> None:
@@ -211,7 +265,8 @@ def diagnose(
             and information criterion whose score is at least ``confirm_ratio`` of the best
             (at most ``confirm`` of them) are confirmed by a full joint refit (:func:`repair`,
             ``refit_steps`` LM steps); of those significant after it (module docstring), the
-            one with the lowest held-out RMS is named.  Effects that mimic each other in the
+            one with the lowest held-out RMS is named (one measured at the tests' opening rests
+            first: module docstring).  Effects that mimic each other in the
             linearised score are told apart here.  An effect with ``confirm_always``
             (:class:`~lpvjax.effects.SolidDiffusion`) is not scored (its gain is invisible to the
             linearisation) and goes to the confirming refit from its best start.
@@ -246,12 +301,17 @@ def diagnose(
               score_candidate(model, n, fit, held, ocv, linear=linear, base_fit=base_fit, base_held=base_held,
                               bic_margin=bic_margin, min_improvement=min_improvement, max_steps=max_steps,
                               strict=strict) for n in candidates]
+    # the tests' opening rests: a model-free reading of the OCV's temperature dependence
+    slopes = temperature_slopes(leading_rests(fit + held, ocv))
+    knots = np.asarray(split_model(model)[0].knots)
+    scored = [_with_rest_check(c, c.effect, knots, slopes) for c in scored]
     scored.sort(key=lambda c: (c.skipped is not None, not np.isfinite(c.score), -np.nan_to_num(c.score)))
     if confirm <= 0:  # no confirmation: the linearised criteria decide
         best = next((c.name for c in scored if c.significant), "none")
         return Diagnosis(best=best, candidates=tuple(scored), localisation=loc, fit_rms_mv=_rms_mv(base_fit),
                          held_rms_mv=_rms_mv(base_held),
-                         fit_sources=tuple(t.source for t in fit), held_sources=tuple(t.source for t in held))
+                         fit_sources=tuple(t.source for t in fit), held_sources=tuple(t.source for t in held),
+                         rest_slopes=slopes)
     promising = [c for c in scored if c.score > 0 and c.bic_gain > bic_margin]
     contenders = [c for c in promising if c.score >= confirm_ratio * promising[0].score][:confirm]
     # effects whose gain the linearised score cannot see (Effect.confirm_always) are refitted anyway
@@ -276,18 +336,25 @@ def diagnose(
         ablated = _rms_mv(ablated_held if held else ablated_fit)
         own = 1.0 - r.rms_after_mv / ablated
         k = [x.name for x in scored].index(c.name)
-        why = next(e for e in r.model.effects if e.name == c.name).implausible()  # the refitted effect's
-        scored[k] = dataclasses.replace(scored[k], refit_score=float(gain), refit_bic_gain=float(bic),
-                                        ablation_gain=float(own), implausible=why,
-                                        significant=bool(gain >= min_improvement and bic > bic_margin
-                                                         and own >= min_improvement and why is None))
-    confirmed = sorted((c for c in scored if c.significant), key=lambda c: -c.refit_score)
+        added = next(e for e in r.model.effects if e.name == c.name)  # the refitted effect
+        checked = _with_rest_check(dataclasses.replace(scored[k], implausible=added.implausible()), added, knots,
+                                   slopes)
+        # an effect that the opening rests measure needs only to lower the held-out error: the model's
+        # slow branches absorb an OCV offset on the tests they were fitted to, so its RMS gain can be small
+        margin = 0.0 if checked.measured_at_rest else min_improvement
+        scored[k] = dataclasses.replace(checked, refit_score=float(gain), refit_bic_gain=float(bic),
+                                        ablation_gain=float(own),
+                                        significant=bool(gain >= margin and gain > 0 and bic > bic_margin
+                                                         and own >= margin and own > 0
+                                                         and checked.implausible is None))
+    # measured effects first: a dynamic effect added before them absorbs part of the OCV error
+    confirmed = sorted((c for c in scored if c.significant), key=lambda c: (not c.measured_at_rest, -c.refit_score))
     best = confirmed[0].name if confirmed else "none"
     repairs.sort(key=lambda r: r.rms_after_mv)
     return Diagnosis(best=best, candidates=tuple(scored), localisation=loc, fit_rms_mv=_rms_mv(base_fit),
                      held_rms_mv=_rms_mv(base_held),
                      fit_sources=tuple(t.source for t in fit), held_sources=tuple(t.source for t in held),
-                     repairs=tuple(repairs))
+                     repairs=tuple(repairs), rest_slopes=slopes)
 
 
 # --------------------------------------------------------------------------

@@ -195,6 +195,13 @@ class Effect(eqx.Module):
         such a fit absorbs model error instead of explaining it."""
         return None
 
+    def rest_slope_mv_per_k(self, soc: float, knots) -> float | None:
+        """The temperature slope (mV/K) this effect gives the voltage of a relaxed cell at
+        ``soc`` (``knots``: the model's SoC knots), or ``None`` for an effect that leaves the
+        rested voltage alone.  :func:`lpvjax.diagnose` compares it with the slope that the
+        tests' opening rests measure (:mod:`lpvjax.rests`)."""
+        return None
+
     @property
     def n_parameters(self) -> int:
         """Number of scalar parameters (the size of every array leaf)."""
@@ -325,6 +332,10 @@ class EntropicOCV(Effect):
             return (f"the entropic term is zero at its reference temperature {self.reference_c:g} degC and every test "
                     "is there; add tests at other temperatures.")
         return None
+
+    def rest_slope_mv_per_k(self, soc, knots):
+        nodes = np.append(np.asarray(knots, np.float64), 1.0)  # linear between nodes, constant beyond
+        return float(np.interp(float(soc), nodes, np.asarray(self.dudt_mv_per_k, np.float64)))
 
     def soc_smoothness(self):
         d = self.dudt_mv_per_k  # second differences (mV/K): a node no test reaches is extrapolated linearly

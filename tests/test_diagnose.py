@@ -59,6 +59,10 @@ def test_names_the_hidden_effect_and_halves_the_validation_error(hidden):
     assert isinstance(wf.model, ExtendedModel) and wf.model.effect_names == (hidden,)
     d = wf.diagnoses[0]
     assert d.best == hidden and d.candidate(hidden).significant
+    # every test opens with a rest: only the entropic campaign's rests show a temperature slope
+    assert len(d.rest_slopes) == 1 and d.rest_slopes[0].significant == (hidden == "ocv_temperature")
+    assert [c.name for c in d.candidates if c.measured_at_rest] == (["ocv_temperature"] if hidden == "ocv_temperature"
+                                                                    else []), d.format()
 
 
 @pytest.mark.slow

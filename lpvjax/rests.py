@@ -1,0 +1,196 @@
+"""The OCV that the tests read at rest: a model-free check of the OCV table over temperature.
+
+A cycler test starts after a soak at its temperature, so the cell is relaxed during the
+rest that opens the test: its voltage there *is* the OCV at the test's initial SoC and
+temperature.  :func:`leading_rests` reads it against the campaign's OCV table,
+``V - OCV(z0, T)`` (mV), one reading per test that opens with a rest of at least
+``min_rest_s``; :func:`temperature_slopes` fits ``offset = c + s (T - reference_c)`` to the
+readings that start at the same SoC, so ``s`` (mV/K) is the temperature dependence of the
+OCV that the table lacks (the entropic coefficient where the table was measured at one
+temperature) and ``c`` the table's error at ``reference_c`` (an SoC error, hysteresis).
+
+This is the potentiometric measurement of an entropic coefficient, from rests the tests
+already hold.  :func:`lpvjax.diagnose` uses it as direct evidence for or against an effect
+that changes the rested voltage with temperature (``Effect.rest_slope_mv_per_k``): the model's
+own slow branches can absorb such an offset on the tests it was fitted to, so that the RMS
+error alone no longer shows it (the DFN entropic campaign of the README).
+
+Host-side numpy; nothing is jitted.  Units: s, A, V at the API; readings in mV.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._constants import REST_C_RATE
+from .data import Test, soc
+from .errors import LpvjaxError
+from .ocv import OCVTable
+
+__all__ = ["MIN_REST_S", "RestReading", "RestSlope", "leading_rests", "temperature_slopes"]
+
+#: Shortest opening rest (s) read as an OCV.
+MIN_REST_S = 60.0
+#: Readings whose initial SoCs differ by at most this share one SoC group.
+SOC_TOLERANCE = 0.05
+#: Smallest temperature span (K) of a group for a slope.
+MIN_SPAN_K = 10.0
+#: A slope is significant when it exceeds this many standard errors ...
+SLOPE_SIGMAS = 4.0
+#: ... and this magnitude (mV/K): below it an entropic term moves the OCV by less than
+#: 1 mV over a 20 K span.
+MIN_SLOPE_MV_PER_K = 0.05
+#: Floor (mV) of a reading's standard error: a cycler's voltage resolution and the OCV
+#: table's own interpolation error, which no number of samples averages away.
+READING_FLOOR_MV = 0.1
+
+
+@dataclass(frozen=True, kw_only=True)
+class RestReading:
+    """One test's opening rest, read against the OCV table.
+
+    Attributes:
+        source: the test's file.
+        temperature_c: its soak temperature (degC).
+        soc: its initial SoC (fraction).
+        offset_mv: mean of ``V - OCV(soc, temperature_c)`` over the second half of the rest (mV).
+        se_mv: its standard error (mV): the scatter over that half, for its effective number of
+            samples (lag-1 autocorrelation), at least :data:`READING_FLOOR_MV`.
+        rest_s: the rest's length (s).
+        samples: samples averaged.
+    """
+
+    source: str
+    temperature_c: float
+    soc: float
+    offset_mv: float
+    se_mv: float
+    rest_s: float
+    samples: int
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RestSlope:
+    """The temperature dependence of the rested voltage at one initial SoC.
+
+    Attributes:
+        soc: mean initial SoC of the group.
+        slope_mv_per_k: ``s`` of ``offset = c + s (T - reference_c)`` (mV/K), weighted least squares.
+        se_mv_per_k: its standard error (mV/K), scaled up by the scatter about the line when that
+            exceeds the readings' own errors.
+        offset_mv: ``c``, the table's error at ``reference_c`` (mV).
+        reference_c: the reference temperature (degC).
+        temperatures_c, sources: the readings used.
+    """
+
+    soc: float
+    slope_mv_per_k: float
+    se_mv_per_k: float
+    offset_mv: float
+    reference_c: float
+    temperatures_c: tuple[float, ...]
+    sources: tuple[str, ...]
+
+    @property
+    def significant(self) -> bool:
+        """Whether the rests show a temperature dependence (:data:`SLOPE_SIGMAS`, :data:`MIN_SLOPE_MV_PER_K`)."""
+        s = abs(self.slope_mv_per_k)
+        return bool(s > SLOPE_SIGMAS * self.se_mv_per_k and s >= MIN_SLOPE_MV_PER_K)
+
+    def tolerance_mv_per_k(self) -> float:
+        """How far (mV/K) a model's slope at this SoC may lie from the measured one and still agree."""
+        return max(SLOPE_SIGMAS * self.se_mv_per_k, 0.5 * abs(self.slope_mv_per_k), MIN_SLOPE_MV_PER_K)
+
+    def to_dict(self) -> dict:
+        d = dict(self.__dict__)
+        d["significant"] = self.significant
+        return d
+
+    def describe(self) -> str:
+        span = f"{min(self.temperatures_c):g} to {max(self.temperatures_c):g} degC"
+        return (f"SoC {self.soc:.2f}: {self.slope_mv_per_k:+.3f} +- {self.se_mv_per_k:.3f} mV/K over {span} "
+                f"({len(self.sources)} tests; {self.offset_mv:+.2f} mV at {self.reference_c:g} degC)"
+                + ("" if self.significant else ", not significant"))
+
+
+def _reading(test: Test, ocv: OCVTable, min_rest_s: float, rest_c_rate: float) -> RestReading | None:
+    i = np.asarray(test.current_a, np.float64)
+    t = np.asarray(test.time_s, np.float64)
+    loaded = np.abs(i) >= rest_c_rate * float(test.capacity_ah)
+    n = int(np.argmax(loaded)) if loaded.any() else i.size
+    if n < 4 or t[n - 1] - t[0] < min_rest_s:
+        return None
+    z = soc(test, check=False)[:n]
+    lo, hi = ocv.soc_range
+    if z.min() < lo or z.max() > hi:
+        return None  # outside the table: nothing to read it against
+    half = slice(n // 2, n)
+    temp = np.full(z[half].shape, float(test.temperature_c))
+    d = 1e3 * (np.asarray(test.voltage_v, np.float64)[half] - np.asarray(ocv(z[half], temp, extrapolate=True)))
+    r = d - d.mean()
+    den = float(r @ r)
+    rho = min(max(float(r[1:] @ r[:-1]) / den, 0.0), 0.99) if den > 0 else 0.0
+    n_eff = max(d.size * (1.0 - rho) / (1.0 + rho), 1.0)
+    se = max(float(d.std()) / np.sqrt(n_eff), READING_FLOOR_MV)
+    return RestReading(source=test.source, temperature_c=float(test.temperature_c), soc=float(z[0]),
+                       offset_mv=float(d.mean()), se_mv=se, rest_s=float(t[n - 1] - t[0]), samples=int(d.size))
+
+
+def leading_rests(
+    tests: Sequence[Test], ocv: OCVTable, *, min_rest_s: float = MIN_REST_S, rest_c_rate: float = REST_C_RATE,
+) -> tuple[RestReading, ...]:
+    """Read the opening rest of every test that has one against ``ocv``.
+
+    A test's opening rest is its samples before the current first reaches ``rest_c_rate``
+    (C-rate); it is read when it lasts at least ``min_rest_s`` seconds and its SoC lies inside
+    the table.  Tests without one are left out (the result may be empty).
+    """
+    if not (np.isfinite(min_rest_s) and min_rest_s > 0):
+        raise LpvjaxError(f"leading_rests: min_rest_s = {min_rest_s!r} must be a positive number of seconds.")
+    if not (np.isfinite(rest_c_rate) and rest_c_rate > 0):
+        raise LpvjaxError(f"leading_rests: rest_c_rate = {rest_c_rate!r} must be a positive C-rate.")
+    out = (_reading(t, ocv, float(min_rest_s), float(rest_c_rate)) for t in tests)
+    return tuple(r for r in out if r is not None)
+
+
+def _slope(group: Sequence[RestReading], reference_c: float) -> RestSlope:
+    x = np.array([r.temperature_c - reference_c for r in group])
+    y = np.array([r.offset_mv for r in group])
+    w = 1.0 / np.array([r.se_mv for r in group]) ** 2
+    a = np.stack([np.ones_like(x), x], axis=1)
+    cov = np.linalg.inv(a.T @ (w[:, None] * a))
+    c, s = cov @ (a.T @ (w * y))
+    dof = len(group) - 2
+    chi2 = float(np.sum(w * (y - c - s * x) ** 2))
+    scale = max(chi2 / dof, 1.0) if dof > 0 else 1.0
+    return RestSlope(soc=float(np.mean([r.soc for r in group])), slope_mv_per_k=float(s),
+                     se_mv_per_k=float(np.sqrt(cov[1, 1] * scale)), offset_mv=float(c), reference_c=float(reference_c),
+                     temperatures_c=tuple(r.temperature_c for r in group), sources=tuple(r.source for r in group))
+
+
+def temperature_slopes(
+    readings: Sequence[RestReading], *, reference_c: float = 25.0, soc_tolerance: float = SOC_TOLERANCE,
+    min_span_k: float = MIN_SPAN_K,
+) -> tuple[RestSlope, ...]:
+    """The rested voltage's temperature slope at each initial SoC that readings share.
+
+    Readings are grouped by initial SoC (each group spans at most ``soc_tolerance``, from its
+    lowest SoC); a group whose temperatures span at least ``min_span_k`` gets a
+    :class:`RestSlope`.  With two distinct temperatures the line goes through them; with more
+    its scatter scales the standard error.
+    """
+    out = []
+    pending = sorted(readings, key=lambda r: r.soc)
+    while pending:
+        group = [r for r in pending if r.soc <= pending[0].soc + soc_tolerance]
+        pending = pending[len(group):]
+        temps = [r.temperature_c for r in group]
+        if max(temps) - min(temps) >= min_span_k:
+            out.append(_slope(group, reference_c))
+    return tuple(out)
