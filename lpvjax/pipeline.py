@@ -31,6 +31,7 @@ from .physical import BranchNormals
 from .kinetics import effect_parameters, identify_kinetics, rms_mv
 from .model import LPVModel, check_temperatures, from_isothermal
 from .ocv import OCVTable
+from .rests import leading_rests, temperature_slopes
 from .scheduling import scheduling_input, validate_knots
 from .simulate import simulate
 from .trim import Knee, knee, trim
@@ -245,7 +246,7 @@ def fit_campaign(
         return tuple(t for t in fit_tests if abs(t.temperature_c - temp) < 1e-9)
 
     temps = sorted({t.temperature_c for t in fit_tests})
-    _check_ocv_temperatures(ocv, temps, campaign)
+    _check_ocv_temperatures(ocv, temps, campaign, fit_tests)
     # each temperature is identified on the knots its data excite (cold tests stop early)
     covered = {temp: excited_range(select(temp)) for temp in temps}
     knots = validate_knots(soc_knots) if soc_knots is not None else _union_knots(covered)
@@ -478,25 +479,39 @@ def _ties_that_fit(
 OCV_TEMPERATURE_GAP_K = 5.0
 
 
-def _check_ocv_temperatures(ocv: OCVTable, temps: Sequence[float], campaign: Campaign) -> None:
+def _check_ocv_temperatures(ocv: OCVTable, temps: Sequence[float], campaign: Campaign,
+                            tests: Sequence[Test] = ()) -> None:
     """Warn when the OCV table holds one temperature and fit tests lie more than
-    :data:`OCV_TEMPERATURE_GAP_K` from it: the OCV's change with temperature is then in no model."""
+    :data:`OCV_TEMPERATURE_GAP_K` from it: the OCV's change with temperature is then in no model.
+    Warn too when the opening rests of ``tests`` (:mod:`lpvjax.rests`) read the OCV against the
+    table with a significant temperature slope: the table's temperature dependence is off there."""
+    slopes = [g for g in temperature_slopes(leading_rests(tests, ocv)) if g.significant]
+    measured = "; ".join(g.describe() for g in slopes)
+    where = campaign.path or "the campaign"
     t_ocv = np.asarray(ocv.temperature_c, np.float64)
-    if t_ocv.size != 1:
-        return
-    far = [t for t in temps if abs(t - float(t_ocv[0])) > OCV_TEMPERATURE_GAP_K]
-    if not far:
-        return
-    warnings.warn(
-        f"{campaign.path or 'the campaign'}: the OCV table holds one temperature ({float(t_ocv[0]):g} degC) and "
-        f"the fit tests at {', '.join(f'{t:g}' for t in far)} degC lie more than {OCV_TEMPERATURE_GAP_K:g} K "
-        "from it. A cell's OCV changes with temperature (an entropic dOCV/dT, typically 0.1-1 mV/K); this "
-        "model does not carry it, and its slowest branch may absorb the offset in the fit tests without "
-        "predicting it elsewhere. Measure the OCV at those temperatures, or test for the term: lpvjax "
-        "diagnose MODEL CAMPAIGN --candidates ocv_temperature.",
-        DataWarning,
-        stacklevel=3,
-    )
+    far = [t for t in temps if abs(t - float(t_ocv[0])) > OCV_TEMPERATURE_GAP_K] if t_ocv.size == 1 else []
+    if far:
+        warnings.warn(
+            f"{where}: the OCV table holds one temperature ({float(t_ocv[0]):g} degC) and "
+            f"the fit tests at {', '.join(f'{t:g}' for t in far)} degC lie more than {OCV_TEMPERATURE_GAP_K:g} K "
+            "from it. A cell's OCV changes with temperature (an entropic dOCV/dT, typically 0.1-1 mV/K); this "
+            "model does not carry it, and its slowest branch may absorb the offset in the fit tests without "
+            "predicting it elsewhere. "
+            + (f"The fit tests' opening rests measure it (OCV - table): {measured}. " if measured else "")
+            + "Measure the OCV at those temperatures, or test for the term: lpvjax "
+            "diagnose MODEL CAMPAIGN --candidates ocv_temperature.",
+            DataWarning,
+            stacklevel=3,
+        )
+    elif measured:
+        warnings.warn(
+            f"{where}: the fit tests' opening rests read the OCV against the table with a temperature slope "
+            f"(OCV - table): {measured}. The table's temperature dependence is off by that much at that SoC; "
+            "check the OCV tests there and the tests' initial SoC, or test for the term: lpvjax diagnose "
+            "MODEL CAMPAIGN --candidates ocv_temperature.",
+            DataWarning,
+            stacklevel=3,
+        )
 
 
 #: R0 rising with temperature by more than this factor between neighbouring temperatures is suspicious.

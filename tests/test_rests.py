@@ -113,3 +113,18 @@ def test_an_entropic_term_is_measured_or_refuted_by_the_rests():
     assert not measured and refuted is not None  # a -0.2 mV/K term where the rests show none
     assert _rest_check(EntropicOCV(jnp.zeros(4)), knots, flat)[:2] == (False, None)  # agrees, shows nothing
     assert _rest_check(agree, knots, ()) == (False, None, None)
+
+
+def test_fit_warns_with_the_slope_the_opening_rests_measure():
+    from lpvjax.errors import DataWarning
+    from lpvjax.pipeline import _check_ocv_temperatures
+
+    for hidden, expect in (("ocv_temperature", True), (None, False)):
+        c = _campaign(hidden)
+        fit = c.select(role="fit")
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            _check_ocv_temperatures(c.ocv, sorted({t.temperature_c for t in fit}), c, fit)
+        text = " ".join(str(w.message) for w in seen if issubclass(w.category, DataWarning))
+        assert ("opening rests read the OCV against the table with a temperature slope (OCV - table): SoC 0.90: "
+                "+0.10" in text) == expect, text
