@@ -670,6 +670,10 @@ def cmd_diagnose(args) -> int:
     model, meta = load_model(args.model)
     campaign = load_campaign(args.campaign, allow_outside=args.allow_outside, progress=_say)
     _check_model_matches(meta, campaign, args.model)
+    if meta.get("kind") == "refined":
+        _say(f"note: {args.model} is a refined model (lpvjax fit --refine). Its slowest branch may have "
+             "absorbed part of a missing effect (an entropic offset, hysteresis' switching) on the fit tests; "
+             "if nothing is named, diagnose the subspace model (lpvjax fit without --refine).")
     ocv = campaign_ocv(campaign)
     tests = [t for t in campaign.tests if t.role in ("fit", "validate")]
     candidates = args.candidates

@@ -138,11 +138,13 @@ def test_repair_report_and_cli(tmp_path, capsys):
     # the command line, on the campaign written to disk
     folder = S.write_campaign(tmp_path / "camp", temperatures=TEMPS, validate_temperatures=TEMPS,
                               effects=S.Effects.only("hysteresis"), dt_s=2.0, noise_std=1e-4)
-    save_model(model, tmp_path / "plain.json", {"cell": c.cell, "capacity_ah": c.capacity_ah})
+    save_model(model, tmp_path / "plain.json", {"cell": c.cell, "capacity_ah": c.capacity_ah, "kind": "refined"})
     rc = main(["diagnose", str(tmp_path / "plain.json"), str(folder), "--repair", "--rounds", "1",
                "-o", str(tmp_path / "repaired.json"), "--json", "--figures", str(tmp_path / "figs")])
     assert rc == 0
-    out = json.loads(capsys.readouterr().out)
+    captured = capsys.readouterr()
+    assert "is a refined model (lpvjax fit --refine)" in captured.err  # the hint to diagnose the subspace model
+    out = json.loads(captured.out)
     assert [e["name"] for e in out["effects"]] == ["hysteresis"]
     assert out["effects"][0]["rms_after_mv"] < 0.5 * out["effects"][0]["rms_before_mv"]
     repaired, meta = load_model(tmp_path / "repaired.json")
