@@ -46,6 +46,10 @@ MIN_SLOPE_MV_PER_K = 0.05
 #: Floor (mV) of a reading's standard error: a cycler's voltage resolution and the OCV
 #: table's own interpolation error, which no number of samples averages away.
 READING_FLOOR_MV = 0.1
+#: A rest whose voltage still drifts by more than this (mV) over its second half, and by more
+#: than 4 standard errors of that drift, is not relaxed (e.g. a test that starts right after a
+#: charge): its reading is kept but left out of :func:`temperature_slopes`.
+MAX_DRIFT_MV = 1.0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -61,6 +65,9 @@ class RestReading:
             samples (lag-1 autocorrelation), at least :data:`READING_FLOOR_MV`.
         rest_s: the rest's length (s).
         samples: samples averaged.
+        drift_mv: how much the voltage moves over that half (mV, a least-squares line).
+        relaxed: whether that drift is within :data:`MAX_DRIFT_MV` or its noise (4 standard
+            errors); an unrelaxed reading is not used for a slope.
     """
 
     source: str
@@ -70,6 +77,8 @@ class RestReading:
     se_mv: float
     rest_s: float
     samples: int
+    drift_mv: float = 0.0
+    relaxed: bool = True
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -138,8 +147,18 @@ def _reading(test: Test, ocv: OCVTable, min_rest_s: float, rest_c_rate: float) -
     rho = min(max(float(r[1:] @ r[:-1]) / den, 0.0), 0.99) if den > 0 else 0.0
     n_eff = max(d.size * (1.0 - rho) / (1.0 + rho), 1.0)
     se = max(float(d.std()) / np.sqrt(n_eff), READING_FLOOR_MV)
+    # relaxation: the drift of a least-squares line over the half, against the noise about that line
+    th = t[half] - t[half].mean()
+    span, sxx = float(t[n - 1] - t[half][0]), float(th @ th)
+    slope = float(th @ r) / sxx if sxx > 0 else 0.0
+    drift = slope * span
+    e = r - slope * th
+    ee = float(e @ e)
+    rho_e = min(max(float(e[1:] @ e[:-1]) / ee, 0.0), 0.99) if ee > 0 else 0.0
+    noise = float(e.std()) * np.sqrt((1.0 + rho_e) / (1.0 - rho_e) / sxx) * span if sxx > 0 else 0.0
     return RestReading(source=test.source, temperature_c=float(test.temperature_c), soc=float(z[0]),
-                       offset_mv=float(d.mean()), se_mv=se, rest_s=float(t[n - 1] - t[0]), samples=int(d.size))
+                       offset_mv=float(d.mean()), se_mv=se, rest_s=float(t[n - 1] - t[0]), samples=int(d.size),
+                       drift_mv=float(drift), relaxed=bool(abs(drift) <= max(MAX_DRIFT_MV, 4.0 * noise)))
 
 
 def leading_rests(
@@ -183,10 +202,11 @@ def temperature_slopes(
     Readings are grouped by initial SoC (each group spans at most ``soc_tolerance``, from its
     lowest SoC); a group whose temperatures span at least ``min_span_k`` gets a
     :class:`RestSlope`.  With two distinct temperatures the line goes through them; with more
-    its scatter scales the standard error.
+    its scatter scales the standard error.  Readings of rests that are not relaxed
+    (``RestReading.relaxed``) are left out.
     """
     out = []
-    pending = sorted(readings, key=lambda r: r.soc)
+    pending = sorted((r for r in readings if r.relaxed), key=lambda r: r.soc)
     while pending:
         group = [r for r in pending if r.soc <= pending[0].soc + soc_tolerance]
         pending = pending[len(group):]

@@ -128,3 +128,18 @@ def test_fit_warns_with_the_slope_the_opening_rests_measure():
         text = " ".join(str(w.message) for w in seen if issubclass(w.category, DataWarning))
         assert ("opening rests read the OCV against the table with a temperature slope (OCV - table): SoC 0.90: "
                 "+0.10" in text) == expect, text
+
+
+def test_a_rest_that_still_relaxes_is_read_but_not_used_for_a_slope():
+    ocv = make_ocv_table(np.linspace(0.0, 1.0, 11), 25.0, np.linspace(3.0, 3.5, 11))
+    v0 = 3.0 + 0.5 * 0.9
+    t = np.arange(300.0)
+    rng = np.random.default_rng(5)
+    relaxing = v0 - 20e-3 * np.exp(-t / 150.0)  # right after a discharge: 4 mV still to go at the end
+    noisy = v0 + 1e-3 * rng.standard_normal(300)  # relaxed, with 1 mV of noise
+    hot, cold = (_test([0.0] * 300 + [2.0] * 10, np.append(v, [v0] * 10), t=temp)
+                 for v, temp in ((relaxing, 45.0), (noisy, 5.0)))
+    r_hot, r_cold = leading_rests([hot, cold], ocv)
+    assert not r_hot.relaxed and r_hot.drift_mv > 4.0
+    assert r_cold.relaxed and abs(r_cold.drift_mv) < 1.0
+    assert temperature_slopes([r_hot, r_cold]) == ()  # one relaxed temperature: no slope
