@@ -279,7 +279,7 @@ def diagnose(
     if not fit:
         raise DiagnoseError("diagnose: no fit tests (role 'fit'); the candidates are fitted on them.")
     _check_match(model, fit + held)
-    _, effects = split_model(model)
+    base, effects = split_model(model)
     strict = candidates is not None
     for n in skip:
         effect_class(n)  # unknown names fail before any work
@@ -303,7 +303,7 @@ def diagnose(
                               strict=strict) for n in candidates]
     # the tests' opening rests: a model-free reading of the OCV's temperature dependence
     slopes = temperature_slopes(leading_rests(fit + held, ocv))
-    knots = np.asarray(split_model(model)[0].knots)
+    knots = np.asarray(base.knots)
     scored = [_with_rest_check(c, c.effect, knots, slopes) for c in scored]
     scored.sort(key=lambda c: (c.skipped is not None, not np.isfinite(c.score), -np.nan_to_num(c.score)))
     if confirm <= 0:  # no confirmation: the linearised criteria decide

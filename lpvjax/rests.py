@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._constants import REST_C_RATE
+from ._stats import lag1_autocorrelation
 from .data import Test, soc
 from .errors import LpvjaxError
 from .ocv import OCVTable
@@ -143,8 +144,7 @@ def _reading(test: Test, ocv: OCVTable, min_rest_s: float, rest_c_rate: float) -
     temp = np.full(z[half].shape, float(test.temperature_c))
     d = 1e3 * (np.asarray(test.voltage_v, np.float64)[half] - np.asarray(ocv(z[half], temp, extrapolate=True)))
     r = d - d.mean()
-    den = float(r @ r)
-    rho = min(max(float(r[1:] @ r[:-1]) / den, 0.0), 0.99) if den > 0 else 0.0
+    rho = lag1_autocorrelation(r, cap=0.99)
     n_eff = max(d.size * (1.0 - rho) / (1.0 + rho), 1.0)
     se = max(float(d.std()) / np.sqrt(n_eff), READING_FLOOR_MV)
     # relaxation: the drift of a least-squares line over the half, against the noise about that line
@@ -153,8 +153,7 @@ def _reading(test: Test, ocv: OCVTable, min_rest_s: float, rest_c_rate: float) -
     slope = float(th @ r) / sxx if sxx > 0 else 0.0
     drift = slope * span
     e = r - slope * th
-    ee = float(e @ e)
-    rho_e = min(max(float(e[1:] @ e[:-1]) / ee, 0.0), 0.99) if ee > 0 else 0.0
+    rho_e = lag1_autocorrelation(e, cap=0.99)
     noise = float(e.std()) * np.sqrt((1.0 + rho_e) / (1.0 - rho_e) / sxx) * span if sxx > 0 else 0.0
     return RestReading(source=test.source, temperature_c=float(test.temperature_c), soc=float(z[0]),
                        offset_mv=float(d.mean()), se_mv=se, rest_s=float(t[n - 1] - t[0]), samples=int(d.size),
