@@ -376,6 +376,10 @@ class Repair:
         per_test: ``(source, role, rms_before_mv, rms_after_mv)`` of every test.
         residual_before_v, residual_after_v: residuals of every test (fit then held-out order
             of ``sources``), for figures.
+        implausible: ``(name, why)`` of every effect of the repaired model whose refitted
+            parameters are implausible (:meth:`~lpvjax.effects.Effect.implausible`): an effect
+            named in an earlier round can lose its meaning when a later one is refitted with it
+            (a hysteresis rate that falls to zero leaves a constant offset).
     """
 
     model: object
@@ -392,6 +396,7 @@ class Repair:
     residual_after_v: tuple
     time_s: tuple
     sources: tuple[str, ...]
+    implausible: tuple[tuple[str, str], ...] = ()
 
     @property
     def rms_before_mv(self) -> float:
@@ -410,6 +415,7 @@ class Repair:
             lines.append(f"  held-out tests: RMS {self.held_rms_before_mv:.3f} -> {self.held_rms_after_mv:.3f} mV")
         for src, role, b, a in self.per_test:
             lines.append(f"    {src.rsplit('/', 1)[-1]:<24s} {role:<9s} {b:8.3f} -> {a:8.3f} mV")
+        lines += [f"  warning: after this refit {name} is implausible: {why}" for name, why in self.implausible]
         return "\n".join(lines)
 
     def figure(self, test: int | str = -1):
@@ -504,7 +510,8 @@ def repair(
     nf = len(fit)
     per_test = tuple((t.source, t.role, _rms_mv([b]), _rms_mv([a])) for t, b, a in zip(fit + held, before, after))
     added = next(e for e in repaired.effects if e.name == start.name)
-    return Repair(model=repaired, effect=start.name, parameters=added.physical(), status=r.status,
+    implausible = tuple((e.name, why) for e in repaired.effects if (why := e.implausible()) is not None)
+    return Repair(implausible=implausible, model=repaired, effect=start.name, parameters=added.physical(), status=r.status,
                   message=r.message, fit_rms_before_mv=_rms_mv(before[:nf]),
                   fit_rms_after_mv=_rms_mv(after[:nf]), held_rms_before_mv=_rms_mv(before[nf:]),
                   held_rms_after_mv=_rms_mv(after[nf:]), per_test=per_test, residual_before_v=tuple(before),
@@ -543,8 +550,15 @@ class Workflow:
                         "linearised_score": c.score, "bic_gain": c.bic_gain,
                         "rms_before_mv": r.rms_before_mv, "rms_after_mv": r.rms_after_mv,
                         "fit_rms_before_mv": r.fit_rms_before_mv, "fit_rms_after_mv": r.fit_rms_after_mv,
-                        "parameters": r.parameters, "status": r.message})
+                        "parameters": r.parameters, "status": r.message,
+                        "implausible_after_refit": dict(r.implausible)})
         return out
+
+    @property
+    def implausible(self) -> tuple[tuple[str, str], ...]:
+        """``(name, why)`` of the final model's effects whose parameters are implausible (see
+        :attr:`Repair.implausible`); empty when nothing was repaired."""
+        return self.repairs[-1].implausible if self.repairs else ()
 
     def format(self) -> str:
         parts = []
@@ -553,6 +567,11 @@ class Workflow:
             if k < len(self.repairs):
                 parts.append(self.repairs[k].format())
         parts.append(f"stopped: {self.stopped}")
+        if self.implausible:
+            parts.append("\n".join(
+                f"warning: in the final model {name} is implausible ({why}); it no longer models what it was "
+                "named for: a later effect took its part. Compare the rounds' held-out RMS and keep the model of "
+                "the round that suits you (--rounds)." for name, why in self.implausible))
         return "\n\n".join(parts)
 
 

@@ -11,14 +11,16 @@ import json
 import warnings
 
 import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from lpvjax import synthetic as S
 from lpvjax._effect_names import EFFECT_NAMES
 from lpvjax.cli import main
 from lpvjax._scoring import _Linearisation, _rms_mv, residuals_split, split_tests
-from lpvjax.diagnose import DiagnoseError, diagnose, find_effects, repair
-from lpvjax.effects import ExtendedModel
+from lpvjax.diagnose import DiagnoseError, Workflow, diagnose, find_effects, repair
+from lpvjax.effects import ExtendedModel, Hysteresis, SocDrift
 from lpvjax.errors import LpvjaxError
 from lpvjax.pipeline import fit_campaign
 from lpvjax.refine import refine
@@ -180,6 +182,25 @@ def _small():
     p = S.a123_like_params((25.0,))
     c = S.make_campaign(temperatures=(25.0,), validate_temperatures=(25.0,), params=p, dt_s=5.0, noise_std=1e-4)
     return c, S.true_model(p, (25.0,))
+
+
+def test_repair_reports_an_earlier_effect_that_became_implausible():
+    """An effect named in an earlier round that the refit leaves implausible is reported, per round
+    and for the final model (here a hysteresis whose rate is far below one settling per discharge:
+    a constant offset)."""
+    c, model = _small()
+    n_t = len(model.temperatures_c)
+    flat = Hysteresis(jnp.zeros(n_t), jnp.zeros(n_t), jnp.asarray(np.log(1e-3)), jnp.asarray(0.0))
+    r = repair(ExtendedModel(model, (flat,)), _tests(c), c.ocv, SocDrift.starts(model)[0], max_steps=2)
+    assert [name for name, _ in r.implausible] == ["hysteresis"]
+    assert "settles only every" in r.implausible[0][1]
+    assert "warning: after this refit hysteresis is implausible" in r.format()
+    wf = Workflow(model=r.model, diagnoses=(), repairs=(r,), stopped="round limit (1) reached")
+    assert wf.implausible == r.implausible
+    assert "in the final model hysteresis is implausible" in wf.format()
+    # a plain repair whose effects stay plausible reports nothing
+    clean = repair(model, _tests(c), c.ocv, SocDrift.starts(model)[0], max_steps=2)
+    assert clean.implausible == () and "warning" not in clean.format()
 
 
 def test_unknown_effect_and_unidentifiable_effect():
