@@ -204,6 +204,12 @@ def temperature_slopes(
     its scatter scales the standard error.  Readings of rests that are not relaxed
     (``RestReading.relaxed``) are left out.
     """
+    if not np.isfinite(reference_c):
+        raise LpvjaxError(f"temperature_slopes: reference_c = {reference_c!r} must be a finite temperature (degC).")
+    if not (np.isfinite(soc_tolerance) and 0 <= soc_tolerance < 1):
+        raise LpvjaxError(f"temperature_slopes: soc_tolerance = {soc_tolerance!r} must be an SoC span in [0, 1).")
+    if not (np.isfinite(min_span_k) and min_span_k > 0):
+        raise LpvjaxError(f"temperature_slopes: min_span_k = {min_span_k!r} must be a positive span of kelvin.")
     out = []
     pending = sorted((r for r in readings if r.relaxed), key=lambda r: r.soc)
     while pending:

@@ -97,6 +97,10 @@ def test_only_an_opening_rest_long_enough_inside_the_table_is_read():
     for bad in ({"min_rest_s": 0.0}, {"min_rest_s": float("nan")}, {"rest_c_rate": -1.0}):
         with pytest.raises(LpvjaxError, match="must be a positive"):
             leading_rests([rest], ocv, **bad)
+    for bad, what in (({"soc_tolerance": 1.5}, "soc_tolerance = 1.5"), ({"min_span_k": 0.0}, "min_span_k = 0.0"),
+                      ({"reference_c": float("inf")}, "reference_c = inf")):
+        with pytest.raises(LpvjaxError, match=f"temperature_slopes: {what} must be"):
+            temperature_slopes([r], **bad)
 
 
 def test_an_entropic_term_is_measured_or_refuted_by_the_rests():
