@@ -110,7 +110,7 @@ def normal_equations(
     grad = jnp.einsum("eup,eu->p", k, atr)
 
     def penalties(v):
-        return penalty_residuals(params_of(v), prob.smooth_soc, prob.smooth_temperature)
+        return penalty_residuals(params_of(v), prob.smooth_soc, prob.smooth_temperature, prob.log_tau_max)
 
     rp, jp = value_and_jacfwd(penalties, flat)  # (n_p,), (n_p, P)
     hess = hess + jp.T @ jp

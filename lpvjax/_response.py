@@ -305,15 +305,23 @@ def sample_scale(batch: Batch) -> Float[Array, "n_e N"]:
     return jnp.sqrt(batch.weight)[:, None] * batch.mask / (V_SCALE * jnp.sqrt(n_total))
 
 
-def penalty_residuals(params: RefineParams, smooth_soc: Array, smooth_temperature: Array) -> Array:
-    """The smoothness penalties: second differences of the log parameters over the SoC nodes
-    (weight ``smooth_soc``) and over the temperature knots (weight ``smooth_temperature``), and
-    each effect's prior across SoC nodes (:meth:`~lpvjax.effects.Effect.soc_smoothness`, weight
-    ``smooth_soc``)."""
+#: Weight of the time-constant cap (:attr:`lpvjax.refine.RefineOptions.max_tau_s`): a time
+#: constant 10 % above the cap costs as much as ~10 mV^2 of squared RMS.
+TAU_CAP_WEIGHT = 1e3
+
+
+def penalty_residuals(params: RefineParams, smooth_soc: Array, smooth_temperature: Array,
+                      log_tau_max: Array | float = float("inf")) -> Array:
+    """The penalties: second differences of the log parameters over the SoC nodes (weight
+    ``smooth_soc``) and over the temperature knots (weight ``smooth_temperature``), each
+    effect's prior across SoC nodes (:meth:`~lpvjax.effects.Effect.soc_smoothness`, weight
+    ``smooth_soc``), and a one-sided cap on the log time constants (``log_tau_max``, ln s;
+    weight :data:`TAU_CAP_WEIGHT`; zero below the cap)."""
     ws, wt = jnp.sqrt(smooth_soc), jnp.sqrt(smooth_temperature)
     parts = [ws * _second_diff(params.log_r, 3), ws * _second_diff(params.log_r0, 2)]
     parts += [wt * _second_diff(p, 0) for p in (params.log_tau, params.log_r, params.log_r0)]
     parts += [ws * e.soc_smoothness() for e in params.effects]
+    parts.append(np.sqrt(TAU_CAP_WEIGHT) * jax.nn.relu(params.log_tau - log_tau_max).ravel())
     return jnp.concatenate(parts)
 
 
@@ -323,13 +331,14 @@ def residuals(
     smooth_soc: Array,
     smooth_temperature: Array,
     ocv: OCVTable | None = None,
+    log_tau_max: Array | float = float("inf"),
 ) -> Array:
     """All residuals: per-sample errors (units of 1 mV, scaled by 1/sqrt(total samples)), penalties.
 
     ``ocv`` is needed only by effects that evaluate it (SoC drift)."""
     y_sim = batch_response(params, batch, ocv)
     samples = ((y_sim - batch.y) * sample_scale(batch)).ravel()
-    return jnp.concatenate([samples, penalty_residuals(params, smooth_soc, smooth_temperature)])
+    return jnp.concatenate([samples, penalty_residuals(params, smooth_soc, smooth_temperature, log_tau_max)])
 
 
 class Problem(eqx.Module):
@@ -344,6 +353,7 @@ class Problem(eqx.Module):
     x0_on: Array
     ocv: OCVTable
     frozen: RefineParams | None = None
+    log_tau_max: Array | float = float("inf")
 
 
 def full_params(free: RefineParams, prob: Problem) -> RefineParams:
@@ -354,7 +364,8 @@ def full_params(free: RefineParams, prob: Problem) -> RefineParams:
 
 def problem_residuals(free: RefineParams, prob: Problem) -> Array:
     """:func:`residuals` (units of 1 mV, scaled; penalties) of the free parameters ``free``."""
-    return residuals(full_params(free, prob), prob.batch, prob.smooth_soc, prob.smooth_temperature, prob.ocv)
+    return residuals(full_params(free, prob), prob.batch, prob.smooth_soc, prob.smooth_temperature, prob.ocv,
+                     prob.log_tau_max)
 
 
 def make_problem(
@@ -368,11 +379,13 @@ def make_problem(
     fit_base: bool = True,
     free_effects: Sequence[bool] | None = None,
     free_spec: RefineParams | None = None,
+    max_tau_s: float | None = None,
 ) -> tuple[RefineParams, Problem]:
     """``(free parameters, problem)`` for :func:`problem_residuals`: all of ``params`` free, or only
     its effects (and initial states) when ``fit_base`` is False; ``free_effects`` (one flag per
     effect) then says which effects are free (default all).  ``free_spec`` (a RefineParams of
-    booleans, as for ``eqx.partition``) overrides both."""
+    booleans, as for ``eqx.partition``) overrides both.  ``max_tau_s`` caps the branch time
+    constants (s) by a penalty (:func:`penalty_residuals`); ``None``: no cap."""
     if free_spec is not None:
         free, frozen = eqx.partition(params, free_spec)
     elif fit_base:
@@ -384,5 +397,6 @@ def make_problem(
                                   for e, f in zip(params.effects, flags)))
         free, frozen = eqx.partition(params, spec)
     prob = Problem(batch, jnp.asarray(float(smooth_soc)), jnp.asarray(float(smooth_temperature)),
-                   jnp.asarray(1.0 if fit_initial_state else 0.0), ocv, frozen)
+                   jnp.asarray(1.0 if fit_initial_state else 0.0), ocv, frozen,
+                   jnp.asarray(np.inf if max_tau_s is None else np.log(float(max_tau_s))))
     return free, prob

@@ -72,7 +72,7 @@ from .errors import DiagnoseError as DiagnoseError
 from .model import check_temperatures
 from .ocv import OCVTable
 from .refine import RefineOptions, Status, refine
-from .rests import RestSlope, leading_rests, temperature_slopes
+from .rests import RestSlope, leading_rests, longest_rest_s, temperature_slopes
 from .trim import trim_knees
 
 __all__ = [
@@ -84,11 +84,30 @@ __all__ = [
     "Workflow",
     "diagnose",
     "find_effects",
+    "refit_tau_cap_s",
     "repair",
 ]
 
-#: The refit settings of :func:`repair` (and of the confirming refits of :func:`diagnose`).
+#: The refit settings of :func:`repair` (and of the confirming refits of :func:`diagnose`).  Its
+#: ``max_tau_s`` is ``None``: :func:`repair` sets the cap from the data (:func:`refit_tau_cap_s`).
 REPAIR_OPTIONS = RefineOptions(max_steps=60, interpolation=None)
+#: :func:`refit_tau_cap_s`: the cap on the base model's time constants in a repair refit, as a
+#: multiple of the fit tests' longest rest (or of the starting model's slowest time constant).
+TAU_CAP_FACTOR = 2.0
+
+
+def refit_tau_cap_s(model, fit: Sequence[Test]) -> float:
+    """The cap (s) on the base model's time constants in the refits of :func:`repair`:
+    :data:`TAU_CAP_FACTOR` times the longer of the fit tests' longest rest and the starting
+    model's slowest time constant.
+
+    A branch much slower than every rest never relaxes in the tests: it integrates the current
+    (per direction and SoC node), and a refit lets it take over what the added effect is for
+    (hysteresis' switching, an OCV offset), leaving the effect a constant.  The cap never binds
+    at the start."""
+    base, _ = split_model(model)
+    slowest = float(np.exp(np.max(np.asarray(base.log_tau))))
+    return TAU_CAP_FACTOR * max(longest_rest_s(fit), slowest)
 
 #: Candidate effects scored by default, in the order they are tried.
 DEFAULT_CANDIDATES: tuple[str, ...] = tuple(EFFECTS)
@@ -380,6 +399,8 @@ class Repair:
             parameters are implausible (:meth:`~lpvjax.effects.Effect.implausible`): an effect
             named in an earlier round can lose its meaning when a later one is refitted with it
             (a hysteresis rate that falls to zero leaves a constant offset).
+        tau_cap_s, at_tau_cap: the cap on the base model's time constants in the refit (s) and
+            how many of them (temperature knots x branches) ended at it (within 1 %).
     """
 
     model: object
@@ -397,6 +418,8 @@ class Repair:
     time_s: tuple
     sources: tuple[str, ...]
     implausible: tuple[tuple[str, str], ...] = ()
+    tau_cap_s: float = float("inf")
+    at_tau_cap: int = 0
 
     @property
     def rms_before_mv(self) -> float:
@@ -415,6 +438,10 @@ class Repair:
             lines.append(f"  held-out tests: RMS {self.held_rms_before_mv:.3f} -> {self.held_rms_after_mv:.3f} mV")
         for src, role, b, a in self.per_test:
             lines.append(f"    {src.rsplit('/', 1)[-1]:<24s} {role:<9s} {b:8.3f} -> {a:8.3f} mV")
+        if self.at_tau_cap:
+            lines.append(f"  note: {self.at_tau_cap} of the base model's time constants ended at the refit's cap of "
+                         f"{self.tau_cap_s:.4g} s (slower branches would integrate the current instead of relaxing "
+                         "in the tests' rests)")
         lines += [f"  warning: after this refit {name} is implausible: {why}" for name, why in self.implausible]
         return "\n".join(lines)
 
@@ -462,7 +489,9 @@ def repair(
         effect: the effect to add: a library name or an :class:`~lpvjax.effects.Effect`.
         diagnosis, candidate: an earlier :func:`diagnose` or scored candidate to start from.
         options: the refit's settings (default :data:`REPAIR_OPTIONS`: 60 steps); the
-            refit always keeps the model's temperature interpolation.
+            refit always keeps the model's temperature interpolation.  Without a
+            ``max_tau_s`` the base model's time constants are capped at
+            :func:`refit_tau_cap_s` (give e.g. ``max_tau_s=1e9`` for no cap).
         extra_rounds: how many more refits a refit that stopped at its step limit gets.
         **keywords: fields of :class:`~lpvjax.refine.RefineOptions` overriding ``options``
             (``max_steps=``, ``smooth_soc=``, ``smooth_temperature=``, ...).
@@ -480,6 +509,8 @@ def repair(
         raise DiagnoseError("repair: no fit tests (role 'fit') to refit on.")
     _check_match(model, fit + held)
     base, effects = split_model(model)
+    if opt.max_tau_s is None:
+        opt = opt.with_(max_tau_s=refit_tau_cap_s(base, fit))
     if isinstance(effect, Effect):
         start, extended = effect, ExtendedModel(base, effects + (effect,))
     else:
@@ -511,7 +542,8 @@ def repair(
     per_test = tuple((t.source, t.role, _rms_mv([b]), _rms_mv([a])) for t, b, a in zip(fit + held, before, after))
     added = next(e for e in repaired.effects if e.name == start.name)
     implausible = tuple((e.name, why) for e in repaired.effects if (why := e.implausible()) is not None)
-    return Repair(implausible=implausible, model=repaired, effect=start.name, parameters=added.physical(), status=r.status,
+    at_cap = int(np.sum(np.asarray(repaired.base.log_tau) >= np.log(0.99 * opt.max_tau_s)))
+    return Repair(implausible=implausible, tau_cap_s=float(opt.max_tau_s), at_tau_cap=at_cap, model=repaired, effect=start.name, parameters=added.physical(), status=r.status,
                   message=r.message, fit_rms_before_mv=_rms_mv(before[:nf]),
                   fit_rms_after_mv=_rms_mv(after[:nf]), held_rms_before_mv=_rms_mv(before[nf:]),
                   held_rms_after_mv=_rms_mv(after[nf:]), per_test=per_test, residual_before_v=tuple(before),
@@ -551,7 +583,8 @@ class Workflow:
                         "rms_before_mv": r.rms_before_mv, "rms_after_mv": r.rms_after_mv,
                         "fit_rms_before_mv": r.fit_rms_before_mv, "fit_rms_after_mv": r.fit_rms_after_mv,
                         "parameters": r.parameters, "status": r.message,
-                        "implausible_after_refit": dict(r.implausible)})
+                        "implausible_after_refit": dict(r.implausible),
+                        "tau_cap_s": r.tau_cap_s, "at_tau_cap": r.at_tau_cap})
         return out
 
     @property

@@ -111,6 +111,10 @@ class RefineOptions:
             initial states if asked): a few parameters, fast.
         trim_knee: leave out each test's end-of-discharge knee (:mod:`lpvjax.trim`), as
             identification does; each trim is warned.
+        max_tau_s: a cap on every branch time constant (s), held by a one-sided penalty
+            (``None``: none).  A branch far slower than the tests' rests no longer relaxes in
+            them: it integrates the current, and can take over an offset or a hysteresis that
+            belongs to an effect (:mod:`lpvjax.diagnose` caps its refits so).
     """
 
     smooth_soc: float = 1e-3
@@ -126,6 +130,7 @@ class RefineOptions:
     progress: bool | Callable[[int, float], None] = False
     fit_base: bool = True
     trim_knee: bool = True
+    max_tau_s: float | None = None
 
     def __post_init__(self):
         ftol, patience = self.ftol, self.patience
@@ -135,6 +140,10 @@ class RefineOptions:
         if isinstance(patience, bool) or not isinstance(patience, int) or patience < 1:
             raise DataError(f"RefineOptions: patience={patience!r:.40} is invalid; give a whole number of "
                             "LM steps >= 1 (e.g. 3).")
+        cap = self.max_tau_s
+        if cap is not None and (isinstance(cap, bool) or not isinstance(cap, (int, float)) or not 0.0 < cap < np.inf):
+            raise DataError(f"RefineOptions: max_tau_s={cap!r:.40} is invalid; give a time constant in seconds > 0 "
+                            "(e.g. 1800), or None for no cap.")
 
     def with_(self, **changes) -> RefineOptions:
         """A copy with ``changes`` (field names of this class; anything else is a ``TypeError``)."""
@@ -184,7 +193,7 @@ def _cost_and_rms(free: RefineParams, prob: Problem) -> tuple[Array, Array]:
     params = full_params(free, prob)
     b = prob.batch
     err = batch_response(params, b, prob.ocv) - b.y  # one simulation serves the cost and the RMS
-    penalties = penalty_residuals(params, prob.smooth_soc, prob.smooth_temperature)
+    penalties = penalty_residuals(params, prob.smooth_soc, prob.smooth_temperature, prob.log_tau_max)
     cost = jnp.sum((err * sample_scale(b)) ** 2) + jnp.sum(penalties**2)
     rms = 1e3 * jnp.sqrt(jnp.sum((err * b.mask) ** 2, axis=1) / jnp.sum(b.mask, axis=1))
     return cost, rms
@@ -336,7 +345,8 @@ def refine(
     batch = make_batch(tests, ocv, weights, opt.extrapolate, model)
     params0, prob = make_problem(params_all, batch, ocv, smooth_soc=opt.smooth_soc,
                                  smooth_temperature=opt.smooth_temperature,
-                                 fit_initial_state=opt.fit_initial_state, fit_base=opt.fit_base)
+                                 fit_initial_state=opt.fit_initial_state, fit_base=opt.fit_base,
+                                 max_tau_s=opt.max_tau_s)
     report = _print_progress if opt.progress is True else (opt.progress if callable(opt.progress) else None)
     solver = NormalLevenbergMarquardt(prob, rtol=opt.rtol, atol=opt.atol, ftol=opt.ftol, patience=opt.patience)
     t0 = time.perf_counter()

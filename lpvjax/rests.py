@@ -15,6 +15,9 @@ that changes the rested voltage with temperature (``Effect.rest_slope_mv_per_k``
 own slow branches can absorb such an offset on the tests it was fitted to, so that the RMS
 error alone no longer shows it (the DFN entropic campaign of the README).
 
+:func:`longest_rest_s` is how long the tests rest at most: the slowest relaxation they can
+show (:func:`lpvjax.diagnose.repair` caps the base model's time constants by it).
+
 Host-side numpy; nothing is jitted.  Units: s, A, V at the API; readings in mV.
 """
 
@@ -31,7 +34,7 @@ from .data import Test, soc
 from .errors import LpvjaxError
 from .ocv import OCVTable
 
-__all__ = ["MIN_REST_S", "RestReading", "RestSlope", "leading_rests", "temperature_slopes"]
+__all__ = ["MIN_REST_S", "RestReading", "RestSlope", "leading_rests", "longest_rest_s", "temperature_slopes"]
 
 #: Shortest opening rest (s) read as an OCV.
 MIN_REST_S = 60.0
@@ -175,6 +178,21 @@ def leading_rests(
         raise LpvjaxError(f"leading_rests: rest_c_rate = {rest_c_rate!r} must be a positive C-rate.")
     out = (_reading(t, ocv, float(min_rest_s), float(rest_c_rate)) for t in tests)
     return tuple(r for r in out if r is not None)
+
+
+def longest_rest_s(tests: Sequence[Test], *, rest_c_rate: float = REST_C_RATE) -> float:
+    """The longest rest (s) of any of ``tests``: consecutive samples with ``|i|`` below
+    ``rest_c_rate`` (C-rate), each held until the next sample; 0 if none rests."""
+    if not (np.isfinite(rest_c_rate) and rest_c_rate > 0):
+        raise LpvjaxError(f"longest_rest_s: rest_c_rate = {rest_c_rate!r} must be a positive C-rate.")
+    best = 0.0
+    for test in tests:
+        t = np.asarray(test.time_s, np.float64)
+        rest = np.abs(np.asarray(test.current_a, np.float64)) < rest_c_rate * float(test.capacity_ah)
+        held = np.cumsum(np.where(rest, np.diff(t, append=t[-1]), 0.0))
+        since_load = held - np.maximum.accumulate(np.where(rest, 0.0, held))  # rest time since the last load
+        best = max(best, float(since_load.max(initial=0.0)))
+    return best
 
 
 def _slope(group: Sequence[RestReading], reference_c: float) -> RestSlope:

@@ -24,6 +24,7 @@ from lpvjax.effects import ExtendedModel, Hysteresis, SocDrift
 from lpvjax.errors import LpvjaxError
 from lpvjax.pipeline import fit_campaign
 from lpvjax.refine import refine
+from lpvjax.rests import longest_rest_s
 from lpvjax.serialization import load_model, save_model
 
 TEMPS = (5.0, 45.0)
@@ -193,6 +194,9 @@ def test_repair_reports_an_earlier_effect_that_became_implausible():
     flat = Hysteresis(jnp.zeros(n_t), jnp.zeros(n_t), jnp.asarray(np.log(1e-3)), jnp.asarray(0.0))
     r = repair(ExtendedModel(model, (flat,)), _tests(c), c.ocv, SocDrift.starts(model)[0], max_steps=2)
     assert [name for name, _ in r.implausible] == ["hysteresis"]
+    # the refit capped the base model's time constants at twice the fit tests' longest rest (or slowest tau)
+    fit = [t for t in _tests(c) if t.role == "fit"]
+    assert r.tau_cap_s == pytest.approx(2.0 * max(longest_rest_s(fit), float(np.exp(np.max(model.log_tau)))))
     assert "settles only every" in r.implausible[0][1]
     assert "warning: after this refit hysteresis is implausible" in r.format()
     wf = Workflow(model=r.model, diagnoses=(), repairs=(r,), stopped="round limit (1) reached")

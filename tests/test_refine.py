@@ -191,8 +191,25 @@ def test_status_is_a_string_enumeration():
     assert RefineOptions().with_(max_steps=3) == RefineOptions(max_steps=3)
 
 
+def test_a_time_constant_cap_holds_the_refit_below_it():
+    """``max_tau_s`` caps every branch time constant (the truth's slow branch is 150 s at 0 degC);
+    a cap that does not bind changes nothing."""
+    truth = _truth()
+    tests = _tests(truth, [0.0, 30.0])
+    free = refine(_perturbed(truth), tests, OCV, max_steps=40)
+    capped = refine(_perturbed(truth), tests, OCV, max_steps=40, max_tau_s=80.0)
+    loose = refine(_perturbed(truth), tests, OCV, max_steps=40, max_tau_s=1e4)
+    tau_free, tau_capped = np.exp(np.asarray(free.model.log_tau)), np.exp(np.asarray(capped.model.log_tau))
+    assert tau_free.max() == pytest.approx(150.0, rel=0.05)
+    assert tau_capped.max() <= 80.0 * 1.05 and tau_capped.max() >= 80.0 * 0.9  # held at the cap, not far below
+    assert capped.cost_after > 2.0 * free.cost_after  # the cap binds: the truth's 150 s branch fits better
+    np.testing.assert_allclose(np.asarray(loose.model.log_tau), np.asarray(free.model.log_tau), rtol=1e-10)
+
+
 def test_a_bad_stall_setting_is_an_error_naming_it():
     for bad, name in (({"ftol": -1e-6}, "ftol"), ({"ftol": float("nan")}, "ftol"), ({"ftol": "1e-6"}, "ftol"),
+                      ({"max_tau_s": 0.0}, "max_tau_s"), ({"max_tau_s": float("inf")}, "max_tau_s"),
+                      ({"max_tau_s": True}, "max_tau_s"), ({"max_tau_s": "600"}, "max_tau_s"),
                       ({"patience": 0}, "patience"), ({"patience": 2.5}, "patience"), ({"patience": True}, "patience")):
         with pytest.raises(LpvjaxError, match=f"RefineOptions: {name}=.* is invalid"):
             RefineOptions(**bad)

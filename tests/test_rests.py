@@ -13,7 +13,7 @@ from lpvjax.diagnose import _rest_check
 from lpvjax.effects import EntropicOCV
 from lpvjax.errors import LpvjaxError
 from lpvjax.ocv import make_ocv_table
-from lpvjax.rests import RestReading, leading_rests, temperature_slopes
+from lpvjax.rests import RestReading, leading_rests, longest_rest_s, temperature_slopes
 
 TEMPS = (5.0, 25.0, 45.0)
 
@@ -101,6 +101,16 @@ def test_only_an_opening_rest_long_enough_inside_the_table_is_read():
                       ({"reference_c": float("inf")}, "reference_c = inf")):
         with pytest.raises(LpvjaxError, match=f"temperature_slopes: {what} must be"):
             temperature_slopes([r], **bad)
+
+
+def test_the_longest_rest_of_the_tests():
+    a = _test([0.0] * 30 + [2.0] * 10 + [0.0] * 120 + [1.0] * 5, [3.4] * 165)  # rests of 30 s and 120 s
+    b = _test([0.0] * 50 + [-1.0] * 20 + [0.0] * 60, [3.4] * 130)  # 50 s, then 60 s to its end (the last held 0 s)
+    assert longest_rest_s([a]) == 120.0 and longest_rest_s([b]) == 59.0 and longest_rest_s([a, b]) == 120.0
+    assert longest_rest_s([_test([2.0] * 20, [3.4] * 20)]) == 0.0 and longest_rest_s([]) == 0.0
+    assert longest_rest_s([a], rest_c_rate=2.0) == 165.0 - 1.0  # below 2C (4 A) is rest here: the whole test
+    with pytest.raises(LpvjaxError, match="longest_rest_s: rest_c_rate = 0 must be a positive"):
+        longest_rest_s([a], rest_c_rate=0)
 
 
 def test_an_entropic_term_is_measured_or_refuted_by_the_rests():
