@@ -543,12 +543,13 @@ def repair(
     added = next(e for e in repaired.effects if e.name == start.name)
     implausible = tuple((e.name, why) for e in repaired.effects if (why := e.implausible()) is not None)
     at_cap = int(np.sum(np.asarray(repaired.base.log_tau) >= np.log(0.99 * opt.max_tau_s)))
-    return Repair(implausible=implausible, tau_cap_s=float(opt.max_tau_s), at_tau_cap=at_cap, model=repaired, effect=start.name, parameters=added.physical(), status=r.status,
+    return Repair(model=repaired, effect=start.name, parameters=added.physical(), status=r.status,
                   message=r.message, fit_rms_before_mv=_rms_mv(before[:nf]),
                   fit_rms_after_mv=_rms_mv(after[:nf]), held_rms_before_mv=_rms_mv(before[nf:]),
                   held_rms_after_mv=_rms_mv(after[nf:]), per_test=per_test, residual_before_v=tuple(before),
                   residual_after_v=tuple(after),
-                  time_s=tuple(t.time_s for t in fit + held), sources=tuple(t.source for t in fit + held))
+                  time_s=tuple(t.time_s for t in fit + held), sources=tuple(t.source for t in fit + held),
+                  implausible=implausible, tau_cap_s=float(opt.max_tau_s), at_tau_cap=at_cap)
 
 
 # --------------------------------------------------------------------------

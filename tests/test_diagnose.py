@@ -202,9 +202,15 @@ def test_repair_reports_an_earlier_effect_that_became_implausible():
     wf = Workflow(model=r.model, diagnoses=(), repairs=(r,), stopped="round limit (1) reached")
     assert wf.implausible == r.implausible
     assert "in the final model hysteresis is implausible" in wf.format()
-    # a plain repair whose effects stay plausible reports nothing
-    clean = repair(model, _tests(c), c.ocv, SocDrift.starts(model)[0], max_steps=2)
+    assert r.at_tau_cap == 0 and "the refit's cap" not in r.format()
+    # a plain repair whose effects stay plausible reports nothing implausible; a cap given below the
+    # slowest time constant holds it there, and the report says so
+    slowest = float(np.exp(np.max(np.asarray(model.log_tau))))
+    clean = repair(model, _tests(c), c.ocv, SocDrift.starts(model)[0], max_steps=2, max_tau_s=0.5 * slowest)
     assert clean.implausible == () and "warning" not in clean.format()
+    assert clean.tau_cap_s == 0.5 * slowest and clean.at_tau_cap >= 1
+    assert float(np.exp(np.max(np.asarray(clean.model.base.log_tau)))) < 0.6 * slowest
+    assert f"ended at the refit's cap of {0.5 * slowest:.4g} s" in clean.format()
 
 
 def test_unknown_effect_and_unidentifiable_effect():
