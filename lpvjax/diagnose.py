@@ -417,9 +417,17 @@ class Repair:
     residual_after_v: tuple
     time_s: tuple
     sources: tuple[str, ...]
-    implausible: tuple[tuple[str, str], ...] = ()
     tau_cap_s: float = float("inf")
-    at_tau_cap: int = 0
+
+    @property
+    def implausible(self) -> tuple[tuple[str, str], ...]:
+        """``(name, why)`` of the repaired model's implausible effects (see the class docstring)."""
+        return tuple((e.name, why) for e in self.model.effects if (why := e.implausible()) is not None)
+
+    @property
+    def at_tau_cap(self) -> int:
+        """How many of the repaired base model's time constants ended at ``tau_cap_s`` (within 1 %)."""
+        return int(np.sum(np.asarray(self.model.base.log_tau) >= np.log(0.99 * self.tau_cap_s)))
 
     @property
     def rms_before_mv(self) -> float:
@@ -541,15 +549,13 @@ def repair(
     nf = len(fit)
     per_test = tuple((t.source, t.role, _rms_mv([b]), _rms_mv([a])) for t, b, a in zip(fit + held, before, after))
     added = next(e for e in repaired.effects if e.name == start.name)
-    implausible = tuple((e.name, why) for e in repaired.effects if (why := e.implausible()) is not None)
-    at_cap = int(np.sum(np.asarray(repaired.base.log_tau) >= np.log(0.99 * opt.max_tau_s)))
     return Repair(model=repaired, effect=start.name, parameters=added.physical(), status=r.status,
                   message=r.message, fit_rms_before_mv=_rms_mv(before[:nf]),
                   fit_rms_after_mv=_rms_mv(after[:nf]), held_rms_before_mv=_rms_mv(before[nf:]),
                   held_rms_after_mv=_rms_mv(after[nf:]), per_test=per_test, residual_before_v=tuple(before),
                   residual_after_v=tuple(after),
                   time_s=tuple(t.time_s for t in fit + held), sources=tuple(t.source for t in fit + held),
-                  implausible=implausible, tau_cap_s=float(opt.max_tau_s), at_tau_cap=at_cap)
+                  tau_cap_s=float(opt.max_tau_s))
 
 
 # --------------------------------------------------------------------------
