@@ -76,6 +76,7 @@ import lpvjax
 from lpvjax.pipeline import campaign_ocv, fit_campaign, validate_campaign
 from lpvjax.refine import refine
 from lpvjax.synthetic import make_campaign
+from lpvjax.synthetic.dfn import add_parameters
 from lpvjax.trim import knee
 
 TEMPERATURE = 25.0
@@ -141,7 +142,7 @@ class PyBOPFit:
             eta = float(campaign.coulombic_efficiency)
             self.model.rhs[soc] = -i * (1.0 - (1.0 - eta) * (i < 0)) / self.model.param.cell_capacity / 3600
         pv = self.model.default_parameter_values
-        pv.update({
+        add_parameters(pv, {
             "Open-circuit voltage [V]": lambda soc: pybamm.Interpolant(zg, vg, soc, name="OCV", interpolator="linear",
                                                                        extrapolate=True),
             "Cell capacity [A.h]": campaign.capacity_ah,
@@ -152,7 +153,7 @@ class PyBOPFit:
             "Ambient temperature [K]": TEMPERATURE + 273.15,
             "Element-1 initial overpotential [V]": 0.0,
             "Element-2 initial overpotential [V]": 0.0,
-        }, check_already_exists=False)
+        })
         self.base = pv
 
     def reference_rms_mv(self, values: dict, test, ocv) -> float:

@@ -222,6 +222,24 @@ def test_physics_campaign_bad_settings_name_the_fix():
         make_physics_campaign(voltage_noise_v=-1.0)
 
 
+def test_the_variants_parameter_values_build_with_the_installed_pybamm():
+    """The hysteresis variant adds parameters Prada2013 lacks (PyBaMM 26.12 changed how)."""
+    pybamm = pytest.importorskip("pybamm")
+    from lpvjax.synthetic.dfn import _parameter_values
+
+    pv, options = _parameter_values("Prada2013", "hysteresis", 0.02, 0.0)
+    assert options["open-circuit potential"] == ("single", "one-state hysteresis")
+    assert pv["Positive particle lithiation hysteresis decay rate"] == 10.0
+    assert pv["Initial hysteresis state in positive electrode"] == 0.0
+    # the two branches sit hysteresis_v apart around the base OCP
+    sto = pybamm.Scalar(0.5)
+    gap = pv.evaluate(pv["Positive electrode delithiation OCP [V]"](sto)) - pv.evaluate(
+        pv["Positive electrode lithiation OCP [V]"](sto))
+    assert float(gap) == pytest.approx(0.02, abs=1e-12)
+    pv, _ = _parameter_values("Prada2013", "entropic", 0.02, 2e-4)
+    assert "Positive electrode OCP entropic change [V.K-1]" in pv.keys()
+
+
 @pytest.mark.slow
 def test_dfn_campaign_fits_with_defaults_and_models_are_physical(dfn_campaign):
     c = dfn_campaign

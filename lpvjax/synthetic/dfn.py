@@ -134,7 +134,8 @@ def _parameter_values(parameter_set: str, variant: str | None, hysteresis_v: flo
     if variant == "hysteresis":
         u = pv["Positive electrode OCP [V]"]
         half = 0.5 * float(hysteresis_v)
-        pv.update(
+        add_parameters(
+            pv,
             {
                 "Positive electrode lithiation OCP [V]": lambda sto: u(sto) - half,
                 "Positive electrode delithiation OCP [V]": lambda sto: u(sto) + half,
@@ -142,7 +143,6 @@ def _parameter_values(parameter_set: str, variant: str | None, hysteresis_v: flo
                 "Positive particle delithiation hysteresis decay rate": 10.0,
                 "Initial hysteresis state in positive electrode": 0.0,
             },
-            check_already_exists=False,
         )
         options["open-circuit potential"] = ("single", "one-state hysteresis")
     elif variant == "entropic":
@@ -155,6 +155,20 @@ def _parameter_values(parameter_set: str, variant: str | None, hysteresis_v: flo
     elif variant is not None:
         raise PhysicsCampaignError(f"variant {variant!r} is unknown; use one of {VARIANTS}.")
     return pv, options
+
+
+def add_parameters(pv, values: dict) -> None:
+    """Set ``values`` in the PyBaMM ``ParameterValues`` ``pv``, adding the names it lacks.
+
+    PyBaMM before 26.12 refuses new names unless ``update`` gets ``check_already_exists=False``;
+    26.12 dropped that keyword (new names are added unless ``strict=True``).  Both are in the
+    ``pybamm`` extra's range, so the keyword is passed only where ``update`` takes it."""
+    import inspect
+
+    if "check_already_exists" in inspect.signature(pv.update).parameters:
+        pv.update(values, check_already_exists=False)
+    else:
+        pv.update(values)
 
 
 class _Cell:
@@ -380,8 +394,10 @@ def make_physics_campaign(
                 time_s, i_rec, v_rec, temperature_c=float(t), initial_soc=z0, capacity_ah=capacity,
                 role=role, source=f"{p.kind}_{t:g}C.csv".replace("-", "m"), extra=tuple(extra),
             ))
-    meta = {"generator": "lpvjax.synthetic.dfn.make_physics_campaign", "parameter_set": parameter_set,
-            "model": model, "variant": variant, "seed": int(seed), "voltage_noise_v": voltage_noise_v,
+    import pybamm
+
+    meta = {"generator": "lpvjax.synthetic.dfn.make_physics_campaign", "pybamm_version": pybamm.__version__,
+            "parameter_set": parameter_set, "model": model, "variant": variant, "seed": int(seed), "voltage_noise_v": voltage_noise_v,
             "current_noise_a": current_noise_a, "ocv": f"C/50 discharge/charge average at {list(ocv_temperatures_c)} degC"}
     return Campaign(
         cell=CELLS.get(parameter_set, parameter_set) + (f", {variant}" if variant else ""),
