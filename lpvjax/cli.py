@@ -295,6 +295,8 @@ def _refine_step(model, campaign, max_steps: int):
     )
     _say(f"refinement: {res.message} after {res.n_steps} steps, cost {res.cost_before:.5g} -> {res.cost_after:.5g}, "
          f"{res.seconds:.1f} s")
+    if res.at_tau_cap:
+        _say(f"note: {res.at_tau_cap} of the refined time constants ended at the cap of {res.tau_cap_s:.4g} s")
     if not res.status.improved:
         return model, "subspace", res.status, res.message
     return res.model, "refined", res.status, res.message

@@ -71,8 +71,9 @@ from .effects import EFFECTS, Effect, ExtendedModel, effect_class, split_model
 from .errors import DiagnoseError as DiagnoseError
 from .model import check_temperatures
 from .ocv import OCVTable
-from .refine import RefineOptions, Status, refine
-from .rests import RestSlope, leading_rests, longest_rest_s, temperature_slopes
+from .refine import TAU_CAP_FACTOR as TAU_CAP_FACTOR
+from .refine import RefineOptions, Status, default_tau_cap_s, n_at_tau_cap, refine
+from .rests import RestSlope, leading_rests, temperature_slopes
 from .trim import trim_knees
 
 __all__ = [
@@ -89,25 +90,12 @@ __all__ = [
 ]
 
 #: The refit settings of :func:`repair` (and of the confirming refits of :func:`diagnose`).  Its
-#: ``max_tau_s`` is ``None``: :func:`repair` sets the cap from the data (:func:`refit_tau_cap_s`).
-REPAIR_OPTIONS = RefineOptions(max_steps=60, interpolation=None)
-#: :func:`refit_tau_cap_s`: the cap on the base model's time constants in a repair refit, as a
-#: multiple of the fit tests' longest rest (or of the starting model's slowest time constant).
-TAU_CAP_FACTOR = 2.0
-
-
-def refit_tau_cap_s(model, fit: Sequence[Test]) -> float:
-    """The cap (s) on the base model's time constants in the refits of :func:`repair`:
-    :data:`TAU_CAP_FACTOR` times the longer of the fit tests' longest rest and the starting
-    model's slowest time constant.
-
-    A branch much slower than every rest never relaxes in the tests: it integrates the current
-    (per direction and SoC node), and a refit lets it take over what the added effect is for
-    (hysteresis' switching, an OCV offset), leaving the effect a constant.  The cap never binds
-    at the start."""
-    base, _ = split_model(model)
-    slowest = float(np.exp(np.max(np.asarray(base.log_tau))))
-    return TAU_CAP_FACTOR * max(longest_rest_s(fit), slowest)
+#: ``max_tau_s`` is ``"auto"``: :func:`repair` caps the base model's time constants at
+#: :func:`refit_tau_cap_s` of the model it starts from.
+REPAIR_OPTIONS = RefineOptions(max_steps=60, interpolation=None, max_tau_s="auto")
+#: The cap on the base model's time constants in a repair refit: the rule of
+#: :func:`lpvjax.refine.default_tau_cap_s` (one rule for every refit), under its old name.
+refit_tau_cap_s = default_tau_cap_s
 
 #: Candidate effects scored by default, in the order they are tried.
 DEFAULT_CANDIDATES: tuple[str, ...] = tuple(EFFECTS)
@@ -427,7 +415,7 @@ class Repair:
     @property
     def at_tau_cap(self) -> int:
         """How many of the repaired base model's time constants ended at ``tau_cap_s`` (within 1 %)."""
-        return int(np.sum(np.asarray(self.model.base.log_tau) >= np.log(0.99 * self.tau_cap_s)))
+        return n_at_tau_cap(self.model, self.tau_cap_s)
 
     @property
     def rms_before_mv(self) -> float:
@@ -497,9 +485,10 @@ def repair(
         effect: the effect to add: a library name or an :class:`~lpvjax.effects.Effect`.
         diagnosis, candidate: an earlier :func:`diagnose` or scored candidate to start from.
         options: the refit's settings (default :data:`REPAIR_OPTIONS`: 60 steps); the
-            refit always keeps the model's temperature interpolation.  Without a
-            ``max_tau_s`` the base model's time constants are capped at
-            :func:`refit_tau_cap_s` (give e.g. ``max_tau_s=1e9`` for no cap).
+            refit always keeps the model's temperature interpolation.  With
+            ``max_tau_s="auto"`` (that of :data:`REPAIR_OPTIONS`) the base model's time constants
+            are capped at :func:`refit_tau_cap_s` of ``model``, once for every refit of the
+            repair (``max_tau_s=None``: no cap, as in :func:`~lpvjax.refine.refine`).
         extra_rounds: how many more refits a refit that stopped at its step limit gets.
         **keywords: fields of :class:`~lpvjax.refine.RefineOptions` overriding ``options``
             (``max_steps=``, ``smooth_soc=``, ``smooth_temperature=``, ...).
@@ -517,8 +506,8 @@ def repair(
         raise DiagnoseError("repair: no fit tests (role 'fit') to refit on.")
     _check_match(model, fit + held)
     base, effects = split_model(model)
-    if opt.max_tau_s is None:
-        opt = opt.with_(max_tau_s=refit_tau_cap_s(base, fit))
+    if opt.max_tau_s == "auto":  # fixed here: a second refit must not double it from the first one's result
+        opt = opt.with_(max_tau_s=default_tau_cap_s(base, fit))
     if isinstance(effect, Effect):
         start, extended = effect, ExtendedModel(base, effects + (effect,))
     else:
@@ -555,7 +544,7 @@ def repair(
                   held_rms_after_mv=_rms_mv(after[nf:]), per_test=per_test, residual_before_v=tuple(before),
                   residual_after_v=tuple(after),
                   time_s=tuple(t.time_s for t in fit + held), sources=tuple(t.source for t in fit + held),
-                  tau_cap_s=float(opt.max_tau_s))
+                  tau_cap_s=r.tau_cap_s)
 
 
 # --------------------------------------------------------------------------

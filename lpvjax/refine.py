@@ -72,6 +72,7 @@ from .effects import ExtendedModel, split_model
 from .errors import DataError
 from .model import LPVModel, check_temperatures
 from .ocv import OCVTable
+from .rests import longest_rest_s
 from .trim import trim_knees
 
 
@@ -111,10 +112,15 @@ class RefineOptions:
             initial states if asked): a few parameters, fast.
         trim_knee: leave out each test's end-of-discharge knee (:mod:`lpvjax.trim`), as
             identification does; each trim is warned.
-        max_tau_s: a cap on every branch time constant (s), held by a one-sided penalty
-            (``None``: none).  A branch far slower than the tests' rests no longer relaxes in
-            them: it integrates the current, and can take over an offset or a hysteresis that
-            belongs to an effect (:mod:`lpvjax.diagnose` caps its refits so).
+        max_tau_s: a cap on every branch time constant (s), held by a one-sided penalty;
+            ``None`` (the default): no cap; ``"auto"``: set from the tests and the starting model
+            (:func:`default_tau_cap_s`: twice the longer of the tests' longest rest and the
+            starting model's slowest time constant, so it never binds at the start).  A branch
+            far slower than the tests' rests no longer relaxes in them: it integrates the
+            current (per direction and SoC node), and can take over an offset or a hysteresis
+            that belongs to an effect (:mod:`lpvjax.diagnose` caps its refits so).  Not the
+            default of a plain refinement: on a known-truth entropic campaign the capped slow
+            branch absorbs part of the offset that the uncapped one leaves to the entropic term.
     """
 
     smooth_soc: float = 1e-3
@@ -130,7 +136,7 @@ class RefineOptions:
     progress: bool | Callable[[int, float], None] = False
     fit_base: bool = True
     trim_knee: bool = True
-    max_tau_s: float | None = None
+    max_tau_s: float | str | None = None
 
     def __post_init__(self):
         ftol, patience = self.ftol, self.patience
@@ -141,9 +147,10 @@ class RefineOptions:
             raise DataError(f"RefineOptions: patience={patience!r:.40} is invalid; give a whole number of "
                             "LM steps >= 1 (e.g. 3).")
         cap = self.max_tau_s
-        if cap is not None and (isinstance(cap, bool) or not isinstance(cap, (int, float)) or not 0.0 < cap < np.inf):
+        if not (cap is None or cap == "auto") and (
+                isinstance(cap, bool) or not isinstance(cap, (int, float)) or not 0.0 < cap < np.inf):
             raise DataError(f"RefineOptions: max_tau_s={cap!r:.40} is invalid; give a time constant in seconds > 0 "
-                            "(e.g. 1800), or None for no cap.")
+                            "(e.g. 1800), \"auto\" (set from the tests' rests) or None for no cap.")
 
     def with_(self, **changes) -> RefineOptions:
         """A copy with ``changes`` (field names of this class; anything else is a ``TypeError``)."""
@@ -166,6 +173,7 @@ class RefineResult:
         cost_before, cost_after: the least-squares cost (squared RMS in mV plus penalties).
         seconds: wall time of the solve (s), compile included.
         notes: warnings raised while setting up the problem.
+        tau_cap_s: the cap on the time constants that the solve held (s; ``inf``: none).
     """
 
     model: LPVModel | ExtendedModel
@@ -180,11 +188,46 @@ class RefineResult:
     cost_after: float
     seconds: float
     notes: tuple[str, ...] = ()
+    tau_cap_s: float = float("inf")
 
     @property
     def converged(self) -> bool:
         """Whether the solver met its tolerances."""
         return self.status == Status.CONVERGED
+
+    @property
+    def at_tau_cap(self) -> int:
+        """How many of the refined base model's time constants ended at ``tau_cap_s``
+        (:func:`n_at_tau_cap`)."""
+        return n_at_tau_cap(self.model, self.tau_cap_s)
+
+
+#: :func:`default_tau_cap_s`: the default cap on the time constants, as a multiple of the tests'
+#: longest rest (or of the starting model's slowest time constant).
+TAU_CAP_FACTOR = 2.0
+
+
+def default_tau_cap_s(model: LPVModel | ExtendedModel, tests: Sequence[Test]) -> float:
+    """The default cap (s) on the branch time constants of a refit (``max_tau_s="auto"``):
+    :data:`TAU_CAP_FACTOR` times the longer of the ``tests``' longest rest
+    (:func:`lpvjax.rests.longest_rest_s`) and ``model``'s slowest time constant.
+
+    A branch much slower than every rest never relaxes in the tests: it integrates the current
+    (per direction and SoC node), so a refit can let it take over an offset or a hysteresis
+    (leaving an effect meant for it a constant), and it extrapolates as a drift beyond the
+    tests.  The cap never binds at the start."""
+    base, _ = split_model(model)
+    slowest = float(np.exp(np.max(np.asarray(base.log_tau))))
+    return TAU_CAP_FACTOR * max(longest_rest_s(tests), slowest)
+
+
+def n_at_tau_cap(model: LPVModel | ExtendedModel, cap_s: float) -> int:
+    """How many of ``model``'s base time constants (temperature knots x branches) lie at or
+    above 0.99 ``cap_s`` (0 for an infinite cap)."""
+    if not np.isfinite(cap_s):
+        return 0
+    base, _ = split_model(model)
+    return int(np.sum(np.asarray(base.log_tau) >= np.log(0.99 * cap_s)))
 
 
 @eqx.filter_jit
@@ -343,10 +386,11 @@ def refine(
     for msg in notes:
         warnings.warn(msg, stacklevel=2)
     batch = make_batch(tests, ocv, weights, opt.extrapolate, model)
+    cap = default_tau_cap_s(model, tests) if opt.max_tau_s == "auto" else opt.max_tau_s
     params0, prob = make_problem(params_all, batch, ocv, smooth_soc=opt.smooth_soc,
                                  smooth_temperature=opt.smooth_temperature,
                                  fit_initial_state=opt.fit_initial_state, fit_base=opt.fit_base,
-                                 max_tau_s=opt.max_tau_s)
+                                 max_tau_s=cap)
     report = _print_progress if opt.progress is True else (opt.progress if callable(opt.progress) else None)
     solver = NormalLevenbergMarquardt(prob, rtol=opt.rtol, atol=opt.atol, ftol=opt.ftol, patience=opt.patience)
     t0 = time.perf_counter()
@@ -373,5 +417,5 @@ def refine(
     return RefineResult(
         model=to_model(p_best, model), initial_states_v=x0, rms_before_mv=rms0, rms_after_mv=rms1,
         sources=batch.sources, status=status, message=message, n_steps=n_steps, cost_before=cost0,
-        cost_after=cost1, seconds=seconds, notes=tuple(notes),
+        cost_after=cost1, seconds=seconds, notes=tuple(notes), tau_cap_s=float("inf") if cap is None else float(cap),
     )

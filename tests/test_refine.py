@@ -12,7 +12,18 @@ from lpvjax.errors import LpvjaxError
 from lpvjax.model import LPVModel
 from lpvjax.ocv import make_ocv_table
 import lpvjax
-from lpvjax.refine import RefineOptions, Status, local_parameters, make_batch, refine, to_model, to_params
+from lpvjax.refine import (
+    TAU_CAP_FACTOR,
+    RefineOptions,
+    Status,
+    default_tau_cap_s,
+    local_parameters,
+    make_batch,
+    refine,
+    to_model,
+    to_params,
+)
+from lpvjax.rests import longest_rest_s
 from lpvjax.simulate import lpv_overvoltage, sample_periods, simulate
 
 KNOTS = np.array([0.3, 0.6])
@@ -193,17 +204,25 @@ def test_status_is_a_string_enumeration():
 
 def test_a_time_constant_cap_holds_the_refit_below_it():
     """``max_tau_s`` caps every branch time constant (the truth's slow branch is 150 s at 0 degC);
-    a cap that does not bind changes nothing."""
+    a cap that does not bind changes nothing, and ``"auto"`` sets it from the data."""
     truth = _truth()
     tests = _tests(truth, [0.0, 30.0])
-    free = refine(_perturbed(truth), tests, OCV, max_steps=40)
+    free = refine(_perturbed(truth), tests, OCV, max_steps=40)  # the default: no cap
     capped = refine(_perturbed(truth), tests, OCV, max_steps=40, max_tau_s=80.0)
     loose = refine(_perturbed(truth), tests, OCV, max_steps=40, max_tau_s=1e4)
+    auto = refine(_perturbed(truth), tests, OCV, max_steps=40, max_tau_s="auto")
     tau_free, tau_capped = np.exp(np.asarray(free.model.log_tau)), np.exp(np.asarray(capped.model.log_tau))
     assert tau_free.max() == pytest.approx(150.0, rel=0.05)
     assert tau_capped.max() <= 80.0 * 1.05 and tau_capped.max() >= 80.0 * 0.9  # held at the cap, not far below
     assert capped.cost_after > 2.0 * free.cost_after  # the cap binds: the truth's 150 s branch fits better
+    assert capped.tau_cap_s == 80.0 and capped.at_tau_cap >= 1 and free.tau_cap_s == np.inf and free.at_tau_cap == 0
     np.testing.assert_allclose(np.asarray(loose.model.log_tau), np.asarray(free.model.log_tau), rtol=1e-10)
+    # "auto": twice the longer of the longest rest and the start's slowest time constant
+    start_slowest = 1.25 * float(np.exp(np.max(np.asarray(truth.log_tau))))
+    assert auto.tau_cap_s == pytest.approx(TAU_CAP_FACTOR * max(longest_rest_s(tests), start_slowest), rel=1e-12)
+    assert auto.tau_cap_s == pytest.approx(default_tau_cap_s(_perturbed(truth), tests), rel=1e-12)
+    assert auto.at_tau_cap == 0  # above the truth's 150 s: it does not bind
+    np.testing.assert_allclose(np.asarray(auto.model.log_tau), np.asarray(free.model.log_tau), rtol=1e-10)
 
 
 def test_a_bad_stall_setting_is_an_error_naming_it():
