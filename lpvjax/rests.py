@@ -34,7 +34,8 @@ from .data import Test, soc
 from .errors import LpvjaxError
 from .ocv import OCVTable
 
-__all__ = ["MIN_REST_S", "RestReading", "RestSlope", "leading_rests", "longest_rest_s", "temperature_slopes"]
+__all__ = ["MIN_REST_S", "RestReading", "RestSlope", "leading_rests", "longest_rest_s", "rest_threshold_a",
+           "temperature_slopes"]
 
 #: Shortest opening rest (s) read as an OCV.
 MIN_REST_S = 60.0
@@ -50,6 +51,14 @@ MIN_SLOPE_MV_PER_K = 0.05
 #: Floor (mV) of a reading's standard error: a cycler's voltage resolution and the OCV
 #: table's own interpolation error, which no number of samples averages away.
 READING_FLOOR_MV = 0.1
+#: A sample rests where ``|i|`` is below ``rest_c_rate`` (C-rate) times the capacity, or below this
+#: many standard deviations of the current's noise at rest, if that is larger: a small cell's
+#: recorded current can be noisier than its rest threshold (5 mA on 0.17 Ah is 0.03 C).
+REST_NOISE_SIGMAS = 5.0
+#: The noise at rest is estimated from the samples whose ``|i|`` is below this C-rate.
+NEAR_ZERO_C_RATE = 0.1
+#: The two robust scales of :func:`rest_threshold_a` must agree within this factor to be noise.
+NOISE_SCALE_AGREEMENT = 1.5
 #: A rest whose voltage still drifts by more than this (mV) over its second half, and by more
 #: than 4 standard errors of that drift, is not relaxed (e.g. a test that starts right after a
 #: charge): its reading is kept but left out of :func:`temperature_slopes`.
@@ -132,10 +141,33 @@ class RestSlope:
                 + ("" if self.significant else ", not significant"))
 
 
+def rest_threshold_a(test: Test, rest_c_rate: float = REST_C_RATE) -> float:
+    """The current (A) below which a sample of ``test`` rests: ``rest_c_rate`` (C-rate) times its
+    capacity, or :data:`REST_NOISE_SIGMAS` times the current's noise at rest if that is larger.
+
+    The noise is estimated from the samples below :data:`NEAR_ZERO_C_RATE` by two robust scales:
+    ``1.4826 median |i|`` (a small constant load, such as a C/30 OCV discharge, inflates it) and
+    ``1.4826 median |di| / sqrt(2)`` over consecutive such samples (a load that varies from
+    sample to sample inflates it).  For white noise about a commanded zero current the two
+    agree; the smaller is used where they agree within :data:`NOISE_SCALE_AGREEMENT`, and no
+    noise estimate otherwise (nor with fewer than 10 such samples)."""
+    i = np.asarray(test.current_a, np.float64)
+    q = float(test.capacity_ah)
+    near = np.abs(i) < NEAR_ZERO_C_RATE * q
+    pairs = near[1:] & near[:-1]
+    sigma = 0.0
+    if near.sum() >= 10 and pairs.sum() >= 10:
+        level = 1.4826 * float(np.median(np.abs(i[near])))
+        step = 1.4826 * float(np.median(np.abs(np.diff(i)[pairs]))) / np.sqrt(2.0)
+        if max(level, step) <= NOISE_SCALE_AGREEMENT * min(level, step):
+            sigma = min(level, step)
+    return max(rest_c_rate * q, REST_NOISE_SIGMAS * sigma)
+
+
 def _reading(test: Test, ocv: OCVTable, min_rest_s: float, rest_c_rate: float) -> RestReading | None:
     i = np.asarray(test.current_a, np.float64)
     t = np.asarray(test.time_s, np.float64)
-    loaded = np.abs(i) >= rest_c_rate * float(test.capacity_ah)
+    loaded = np.abs(i) >= rest_threshold_a(test, rest_c_rate)
     n = int(np.argmax(loaded)) if loaded.any() else i.size
     if n < 4 or t[n - 1] - t[0] < min_rest_s:
         return None
@@ -168,8 +200,8 @@ def leading_rests(
 ) -> tuple[RestReading, ...]:
     """Read the opening rest of every test that has one against ``ocv``.
 
-    A test's opening rest is its samples before the current first reaches ``rest_c_rate``
-    (C-rate); it is read when it lasts at least ``min_rest_s`` seconds and its SoC lies inside
+    A test's opening rest is its samples before the current first reaches
+    :func:`rest_threshold_a` (``rest_c_rate`` in C-rate, or the noise at rest); it is read when it lasts at least ``min_rest_s`` seconds and its SoC lies inside
     the table.  Tests without one are left out (the result may be empty).
     """
     if not (np.isfinite(min_rest_s) and min_rest_s > 0):
@@ -182,13 +214,14 @@ def leading_rests(
 
 def longest_rest_s(tests: Sequence[Test], *, rest_c_rate: float = REST_C_RATE) -> float:
     """The longest rest (s) of any of ``tests``: consecutive samples with ``|i|`` below
-    ``rest_c_rate`` (C-rate), each held until the next sample; 0 if none rests."""
+    :func:`rest_threshold_a` (``rest_c_rate``, or the noise at rest), each held until the next
+    sample; 0 if none rests."""
     if not (np.isfinite(rest_c_rate) and rest_c_rate > 0):
         raise LpvjaxError(f"longest_rest_s: rest_c_rate = {rest_c_rate!r} must be a positive C-rate.")
     best = 0.0
     for test in tests:
         t = np.asarray(test.time_s, np.float64)
-        rest = np.abs(np.asarray(test.current_a, np.float64)) < rest_c_rate * float(test.capacity_ah)
+        rest = np.abs(np.asarray(test.current_a, np.float64)) < rest_threshold_a(test, rest_c_rate)
         held = np.cumsum(np.where(rest, np.diff(t, append=t[-1]), 0.0))
         since_load = held - np.maximum.accumulate(np.where(rest, 0.0, held))  # rest time since the last load
         best = max(best, float(since_load.max(initial=0.0)))

@@ -13,7 +13,14 @@ from lpvjax.diagnose import _rest_check
 from lpvjax.effects import EntropicOCV
 from lpvjax.errors import LpvjaxError
 from lpvjax.ocv import make_ocv_table
-from lpvjax.rests import RestReading, leading_rests, longest_rest_s, temperature_slopes
+from lpvjax.rests import (
+    REST_NOISE_SIGMAS,
+    RestReading,
+    leading_rests,
+    longest_rest_s,
+    rest_threshold_a,
+    temperature_slopes,
+)
 
 TEMPS = (5.0, 25.0, 45.0)
 
@@ -111,6 +118,36 @@ def test_the_longest_rest_of_the_tests():
     assert longest_rest_s([a], rest_c_rate=2.0) == 165.0 - 1.0  # below 2C (4 A) is rest here: the whole test
     with pytest.raises(LpvjaxError, match="longest_rest_s: rest_c_rate = 0 must be a positive"):
         longest_rest_s([a], rest_c_rate=0)
+
+
+def test_a_rest_is_found_under_current_noise_larger_than_the_rest_threshold():
+    """A small cell's recorded current can be noisier than 0.01 C (here 5 mA on 0.17 Ah, as on the
+    Ecker2015 DFN campaign); its rests are still rests.  Constant or varying low loads do not
+    inflate the noise estimate."""
+    rng = np.random.default_rng(5)
+    q, sigma = 0.17, 5e-3
+    current = np.r_[np.zeros(300), np.full(200, 0.25 * q), np.zeros(400), np.full(100, -0.5 * q)]
+    noisy = current + sigma * rng.standard_normal(current.size)
+    n = current.size
+    ocv = make_ocv_table(np.linspace(0.0, 1.0, 11), 25.0, np.linspace(3.0, 3.5, 11))
+    test = make_test(np.arange(n, dtype=float), noisy, np.full(n, 3.45 + 1e-3), temperature_c=25.0,
+                     initial_soc=0.9, capacity_ah=q, role="fit", source="small.csv")
+    thr = rest_threshold_a(test)
+    assert 0.9 * REST_NOISE_SIGMAS * sigma < thr < 1.1 * REST_NOISE_SIGMAS * sigma < 0.25 * q
+    (r,) = leading_rests([test], ocv)
+    assert r.rest_s == 299.0 and r.offset_mv == pytest.approx(1.0, abs=0.1)  # SoC counts the noise too
+    assert longest_rest_s([test]) == pytest.approx(400.0, abs=1.0)
+    # the threshold by C-rate alone (0.01 C = 1.7 mA) would have found no rest here
+    assert np.argmax(np.abs(noisy) >= 0.01 * q) < 60
+    # a quiet recording keeps the C-rate threshold; so do a constant C/30 load and a varying load
+    quiet = make_test(np.arange(n, dtype=float), current, np.full(n, 3.4), temperature_c=25.0, initial_soc=0.9,
+                      capacity_ah=q, role="fit", source="quiet.csv")
+    assert rest_threshold_a(quiet) == 0.01 * q
+    small = 1e-5 * rng.standard_normal(2000)
+    for load in (np.full(2000, q / 30.0) + small, 0.08 * q * np.abs(np.sin(np.arange(2000) / 3.0)) + small):
+        t_load = make_test(np.arange(2000, dtype=float), load, np.full(2000, 3.4), temperature_c=25.0,
+                           initial_soc=0.9, capacity_ah=q, role="fit", source="load.csv")
+        assert rest_threshold_a(t_load) < 0.01 * q * 1.01
 
 
 def test_an_entropic_term_is_measured_or_refuted_by_the_rests():
