@@ -413,6 +413,11 @@ class Repair:
         return tuple((e.name, why) for e in self.model.effects if (why := e.implausible()) is not None)
 
     @property
+    def caveats(self) -> tuple[str, ...]:
+        """The repaired model's physically doubtful values (:meth:`~lpvjax.effects.Effect.caveats`)."""
+        return tuple(c for e in self.model.effects for c in e.caveats(self.model.base.knots))
+
+    @property
     def at_tau_cap(self) -> int:
         """How many of the repaired base model's time constants ended at ``tau_cap_s`` (within 1 %)."""
         return n_at_tau_cap(self.model, self.tau_cap_s)
@@ -439,6 +444,7 @@ class Repair:
                          f"{self.tau_cap_s:.4g} s (slower branches would integrate the current instead of relaxing "
                          "in the tests' rests)")
         lines += [f"  warning: after this refit {name} is implausible: {why}" for name, why in self.implausible]
+        lines += [f"  warning: {c}" for c in self.caveats]
         return "\n".join(lines)
 
     def figure(self, test: int | str = -1):
@@ -579,7 +585,7 @@ class Workflow:
                         "rms_before_mv": r.rms_before_mv, "rms_after_mv": r.rms_after_mv,
                         "fit_rms_before_mv": r.fit_rms_before_mv, "fit_rms_after_mv": r.fit_rms_after_mv,
                         "parameters": r.parameters, "status": r.message,
-                        "implausible_after_refit": dict(r.implausible),
+                        "implausible_after_refit": dict(r.implausible), "caveats": list(r.caveats),
                         "tau_cap_s": r.tau_cap_s, "at_tau_cap": r.at_tau_cap})
         return out
 

@@ -195,6 +195,13 @@ class Effect(eqx.Module):
         such a fit absorbs model error instead of explaining it."""
         return None
 
+    def caveats(self, knots) -> tuple[str, ...]:
+        """Fitted values that are physically doubtful but do not make the effect implausible
+        (``knots``: the model's SoC knots): each a sentence naming the node and the value.  An
+        effect that is right where the tests have data can take extreme values at a node they
+        hardly constrain; the workflow still names it, and its reports print these as warnings."""
+        return ()
+
     def rest_slope_mv_per_k(self, soc: float, knots) -> float | None:
         """The temperature slope (mV/K) this effect gives the voltage of a relaxed cell at
         ``soc`` (``knots``: the model's SoC knots), or ``None`` for an effect that leaves the
@@ -300,6 +307,12 @@ class Hysteresis(Effect):
         return None  # acts through apply only
 
 
+#: :meth:`EntropicOCV.caveats`: an entropic coefficient beyond this (mV/K) at an SoC node is
+#: warned.  Cells' measured dOCV/dT lie within about +-1 mV/K (graphite, LFP, NMC, NCA); the
+#: bound leaves room for the steep ends of the OCV.
+MAX_ENTROPIC_MV_PER_K = 2.0
+
+
 class EntropicOCV(Effect):
     """Temperature-dependent OCV: ``y += dOCV/dT(z) (T - reference_c)``, ``dOCV/dT`` (mV/K) on the SoC nodes.
 
@@ -332,6 +345,15 @@ class EntropicOCV(Effect):
             return (f"the entropic term is zero at its reference temperature {self.reference_c:g} degC and every test "
                     "is there; add tests at other temperatures.")
         return None
+
+    def caveats(self, knots):
+        nodes = np.append(np.asarray(knots, np.float64), 1.0)
+        d = np.asarray(self.dudt_mv_per_k, np.float64)
+        return tuple(
+            f"{OCV_TEMPERATURE}: dOCV/dT = {v:+.2f} mV/K at SoC node {z:g} is beyond the +-{MAX_ENTROPIC_MV_PER_K:g} mV/K "
+            "of Li-ion cells; the fit tests hardly constrain it there (check the SoC range they cover at each "
+            "temperature), so the model's OCV there is extrapolation"
+            for z, v in zip(nodes, d) if abs(v) > MAX_ENTROPIC_MV_PER_K)
 
     def rest_slope_mv_per_k(self, soc, knots):
         nodes = np.append(np.asarray(knots, np.float64), 1.0)  # linear between nodes, constant beyond

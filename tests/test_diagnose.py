@@ -6,6 +6,7 @@ cell's order 2, then joint refinement).  The voltage noise is 0.1 mV (a good cyc
 noise several effects sit within the noise and no repair could halve the RMS error.
 """
 
+import dataclasses
 import functools
 import json
 import warnings
@@ -20,7 +21,7 @@ from lpvjax._effect_names import EFFECT_NAMES
 from lpvjax.cli import main
 from lpvjax._scoring import _Linearisation, _rms_mv, residuals_split, split_tests
 from lpvjax.diagnose import DiagnoseError, Workflow, diagnose, find_effects, repair
-from lpvjax.effects import ExtendedModel, Hysteresis, SocDrift
+from lpvjax.effects import EntropicOCV, ExtendedModel, Hysteresis, SocDrift
 from lpvjax.errors import LpvjaxError
 from lpvjax.pipeline import fit_campaign
 from lpvjax.refine import refine
@@ -211,6 +212,16 @@ def test_repair_reports_an_earlier_effect_that_became_implausible():
     assert clean.tau_cap_s == 0.5 * slowest and clean.at_tau_cap >= 1
     assert float(np.exp(np.max(np.asarray(clean.model.base.log_tau)))) < 0.6 * slowest
     assert f"ended at the refit's cap of {0.5 * slowest:.4g} s" in clean.format()
+    # a physically extreme value at one SoC node is warned (named with its node), not rejected
+    assert clean.caveats == ()
+    nodes = np.append(np.asarray(clean.model.base.knots), 1.0)
+    steep = np.full(nodes.size, -0.2)
+    steep[0] = -5.65
+    odd = dataclasses.replace(clean, model=ExtendedModel(clean.model.base, clean.model.effects + (
+        EntropicOCV(jnp.asarray(steep)),)))
+    assert odd.implausible == ()
+    (caveat,) = odd.caveats
+    assert f"-5.65 mV/K at SoC node {nodes[0]:g}" in caveat and f"warning: {caveat}" in odd.format()
 
 
 def test_unknown_effect_and_unidentifiable_effect():
