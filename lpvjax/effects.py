@@ -223,6 +223,11 @@ def _n_nodes(model: LPVModel) -> int:
     return int(np.asarray(model.knots).size) + 1
 
 
+def _node_socs(knots) -> np.ndarray:
+    """The SoC of each node of the spline on ``knots``: the knots and SoC 1."""
+    return np.append(np.asarray(knots, np.float64), 1.0)
+
+
 def _list(x) -> float | list[float]:
     a = np.asarray(x, np.float64)
     return float(a) if a.ndim == 0 else a.tolist()
@@ -347,17 +352,15 @@ class EntropicOCV(Effect):
         return None
 
     def caveats(self, knots):
-        nodes = np.append(np.asarray(knots, np.float64), 1.0)
         d = np.asarray(self.dudt_mv_per_k, np.float64)
         return tuple(
             f"{OCV_TEMPERATURE}: dOCV/dT = {v:+.2f} mV/K at SoC node {z:g} is beyond the +-{MAX_ENTROPIC_MV_PER_K:g} mV/K "
             "of Li-ion cells; the fit tests hardly constrain it there (check the SoC range they cover at each "
             "temperature), so the model's OCV there is extrapolation"
-            for z, v in zip(nodes, d) if abs(v) > MAX_ENTROPIC_MV_PER_K)
+            for z, v in zip(_node_socs(knots), d, strict=True) if abs(v) > MAX_ENTROPIC_MV_PER_K)
 
-    def rest_slope_mv_per_k(self, soc, knots):
-        nodes = np.append(np.asarray(knots, np.float64), 1.0)  # linear between nodes, constant beyond
-        return float(np.interp(float(soc), nodes, np.asarray(self.dudt_mv_per_k, np.float64)))
+    def rest_slope_mv_per_k(self, soc, knots):  # linear between nodes, constant beyond
+        return float(np.interp(float(soc), _node_socs(knots), np.asarray(self.dudt_mv_per_k, np.float64)))
 
     def soc_smoothness(self):
         d = self.dudt_mv_per_k  # second differences (mV/K): a node no test reaches is extrapolated linearly

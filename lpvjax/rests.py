@@ -141,6 +141,11 @@ class RestSlope:
                 + ("" if self.significant else ", not significant"))
 
 
+def _check_rest_c_rate(where: str, rest_c_rate: float) -> None:
+    if not (np.isfinite(rest_c_rate) and rest_c_rate > 0):
+        raise LpvjaxError(f"{where}: rest_c_rate = {rest_c_rate!r} must be a positive C-rate.")
+
+
 def rest_threshold_a(test: Test, rest_c_rate: float = REST_C_RATE) -> float:
     """The current (A) below which a sample of ``test`` rests: ``rest_c_rate`` (C-rate) times its
     capacity, or :data:`REST_NOISE_SIGMAS` times the current's noise at rest if that is larger.
@@ -201,13 +206,13 @@ def leading_rests(
     """Read the opening rest of every test that has one against ``ocv``.
 
     A test's opening rest is its samples before the current first reaches
-    :func:`rest_threshold_a` (``rest_c_rate`` in C-rate, or the noise at rest); it is read when it lasts at least ``min_rest_s`` seconds and its SoC lies inside
-    the table.  Tests without one are left out (the result may be empty).
+    :func:`rest_threshold_a` (``rest_c_rate`` in C-rate, or the noise at rest); it is read when
+    it lasts at least ``min_rest_s`` seconds and its SoC lies inside the table.  Tests without
+    one are left out (the result may be empty).
     """
     if not (np.isfinite(min_rest_s) and min_rest_s > 0):
         raise LpvjaxError(f"leading_rests: min_rest_s = {min_rest_s!r} must be a positive number of seconds.")
-    if not (np.isfinite(rest_c_rate) and rest_c_rate > 0):
-        raise LpvjaxError(f"leading_rests: rest_c_rate = {rest_c_rate!r} must be a positive C-rate.")
+    _check_rest_c_rate("leading_rests", rest_c_rate)
     out = (_reading(t, ocv, float(min_rest_s), float(rest_c_rate)) for t in tests)
     return tuple(r for r in out if r is not None)
 
@@ -216,8 +221,7 @@ def longest_rest_s(tests: Sequence[Test], *, rest_c_rate: float = REST_C_RATE) -
     """The longest rest (s) of any of ``tests``: consecutive samples with ``|i|`` below
     :func:`rest_threshold_a` (``rest_c_rate``, or the noise at rest), each held until the next
     sample; 0 if none rests."""
-    if not (np.isfinite(rest_c_rate) and rest_c_rate > 0):
-        raise LpvjaxError(f"longest_rest_s: rest_c_rate = {rest_c_rate!r} must be a positive C-rate.")
+    _check_rest_c_rate("longest_rest_s", rest_c_rate)
     best = 0.0
     for test in tests:
         t = np.asarray(test.time_s, np.float64)

@@ -397,8 +397,8 @@ def make_physics_campaign(
     import pybamm
 
     meta = {"generator": "lpvjax.synthetic.dfn.make_physics_campaign", "pybamm_version": pybamm.__version__,
-            "parameter_set": parameter_set, "model": model, "variant": variant, "seed": int(seed), "voltage_noise_v": voltage_noise_v,
-            "current_noise_a": current_noise_a, "ocv": f"C/50 discharge/charge average at {list(ocv_temperatures_c)} degC"}
+            "parameter_set": parameter_set, "model": model, "variant": variant, "seed": int(seed),
+            "voltage_noise_v": voltage_noise_v, "current_noise_a": current_noise_a, "ocv": f"C/50 discharge/charge average at {list(ocv_temperatures_c)} degC"}
     return Campaign(
         cell=CELLS.get(parameter_set, parameter_set) + (f", {variant}" if variant else ""),
         capacity_ah=float(capacity), coulombic_efficiency=1.0, ocv=table, tests=tuple(tests),
