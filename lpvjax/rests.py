@@ -156,6 +156,7 @@ def rest_threshold_a(test: Test, rest_c_rate: float = REST_C_RATE) -> float:
     sample to sample inflates it).  For white noise about a commanded zero current the two
     agree; the smaller is used where they agree within :data:`NOISE_SCALE_AGREEMENT`, and no
     noise estimate otherwise (nor with fewer than 10 such samples)."""
+    _check_rest_c_rate("rest_threshold_a", rest_c_rate)
     i = np.asarray(test.current_a, np.float64)
     q = float(test.capacity_ah)
     near = np.abs(i) < NEAR_ZERO_C_RATE * q

@@ -148,6 +148,9 @@ def test_a_rest_is_found_under_current_noise_larger_than_the_rest_threshold():
         t_load = make_test(np.arange(2000, dtype=float), load, np.full(2000, 3.4), temperature_c=25.0,
                            initial_soc=0.9, capacity_ah=q, role="fit", source="load.csv")
         assert rest_threshold_a(t_load) < 0.01 * q * 1.01
+    for bad in (0.0, -0.01, float("nan")):
+        with pytest.raises(LpvjaxError, match="rest_threshold_a: rest_c_rate = .* must be a positive C-rate"):
+            rest_threshold_a(test, bad)
 
 
 def test_an_entropic_term_is_measured_or_refuted_by_the_rests():
